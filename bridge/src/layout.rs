@@ -1,0 +1,209 @@
+//! A machine-readable description of the wire layout, generated from the Rust definitions.
+//!
+//! `amf-selector wire-layout --json` prints [`wire_layout`]; the Python client's test compares
+//! its ctypes mirror against it field by field (name, offset, type, count), so the two languages
+//! cannot drift apart silently.
+
+use core::mem::{align_of, offset_of, size_of};
+use serde::Serialize;
+use std::collections::BTreeMap;
+
+use crate::outcome::ComputeMode;
+use crate::service::ServiceNames;
+use crate::view::Objective;
+use crate::wire::*;
+
+/// One field of a `#[repr(C)]` struct.
+#[derive(Debug, Clone, Serialize)]
+pub struct FieldLayout {
+    pub name: &'static str,
+    pub offset: usize,
+    /// Element type: `u8`, `u32`, `u64`, `f64` or the name of another struct.
+    pub r#type: &'static str,
+    /// Array length (1 for a scalar).
+    pub count: usize,
+}
+
+/// One `#[repr(C)]` struct.
+#[derive(Debug, Clone, Serialize)]
+pub struct StructLayout {
+    /// The iceoryx2 type name, which the Python mirror's `type_name()` must return.
+    pub type_name: &'static str,
+    pub size: usize,
+    pub align: usize,
+    pub fields: Vec<FieldLayout>,
+}
+
+/// Everything a client in another language needs to speak the protocol.
+#[derive(Debug, Clone, Serialize)]
+pub struct WireLayout {
+    pub protocol_version: u32,
+    pub request_magic: u32,
+    pub response_magic: u32,
+    pub max_sections: usize,
+    pub max_ndim: usize,
+    pub section_align: u64,
+    pub message_capacity: usize,
+    /// Payload element type of both directions (`u64` words).
+    pub payload_element: &'static str,
+    pub structs: BTreeMap<&'static str, StructLayout>,
+    pub dtypes: BTreeMap<&'static str, u32>,
+    pub fields: BTreeMap<&'static str, u32>,
+    pub error_codes: BTreeMap<&'static str, u32>,
+    pub objectives: BTreeMap<&'static str, u32>,
+    pub kinds: BTreeMap<&'static str, u32>,
+    pub modes: BTreeMap<&'static str, u32>,
+    /// Service names with `{instance}` where the instance name goes.
+    pub services: ServiceNames,
+}
+
+macro_rules! field {
+    ($ty:ty, $name:ident, $elem:literal, $count:expr) => {
+        FieldLayout {
+            name: stringify!($name),
+            offset: offset_of!($ty, $name),
+            r#type: $elem,
+            count: $count,
+        }
+    };
+}
+
+fn section_entry() -> StructLayout {
+    StructLayout {
+        type_name: "amf::SectionEntry",
+        size: size_of::<SectionEntry>(),
+        align: align_of::<SectionEntry>(),
+        fields: vec![
+            field!(SectionEntry, field, "u32", 1),
+            field!(SectionEntry, dtype, "u32", 1),
+            field!(SectionEntry, ndim, "u32", 1),
+            field!(SectionEntry, reserved, "u32", 1),
+            field!(SectionEntry, shape, "u64", MAX_NDIM),
+            field!(SectionEntry, offset, "u64", 1),
+            field!(SectionEntry, nbytes, "u64", 1),
+        ],
+    }
+}
+
+fn request_header() -> StructLayout {
+    StructLayout {
+        type_name: "amf::RequestHeader",
+        size: size_of::<RequestHeader>(),
+        align: align_of::<RequestHeader>(),
+        fields: vec![
+            field!(RequestHeader, magic, "u32", 1),
+            field!(RequestHeader, protocol_version, "u32", 1),
+            field!(RequestHeader, request_id, "u64", 1),
+            field!(RequestHeader, kind, "u32", 1),
+            field!(RequestHeader, objective, "u32", 1),
+            field!(RequestHeader, noise_var, "f64", 1),
+            field!(RequestHeader, prior_var, "f64", 1),
+            field!(RequestHeader, seed, "u64", 1),
+            field!(RequestHeader, temperature, "f64", 1),
+            field!(RequestHeader, batch_size, "u32", 1),
+            field!(RequestHeader, n_tasks, "u32", 1),
+            field!(RequestHeader, normalize, "u32", 1),
+            field!(RequestHeader, max_proxies, "u32", 1),
+            field!(RequestHeader, n_sections, "u32", 1),
+            field!(RequestHeader, reserved, "u32", 1),
+            field!(RequestHeader, payload_bytes, "u64", 1),
+            field!(RequestHeader, sections, "SectionEntry", MAX_SECTIONS),
+        ],
+    }
+}
+
+fn response_header() -> StructLayout {
+    StructLayout {
+        type_name: "amf::ResponseHeader",
+        size: size_of::<ResponseHeader>(),
+        align: align_of::<ResponseHeader>(),
+        fields: vec![
+            field!(ResponseHeader, magic, "u32", 1),
+            field!(ResponseHeader, protocol_version, "u32", 1),
+            field!(ResponseHeader, request_id, "u64", 1),
+            field!(ResponseHeader, status, "u32", 1),
+            field!(ResponseHeader, error_field, "u32", 1),
+            field!(ResponseHeader, mode, "u32", 1),
+            field!(ResponseHeader, n_sections, "u32", 1),
+            field!(ResponseHeader, decode_seconds, "f64", 1),
+            field!(ResponseHeader, compute_seconds, "f64", 1),
+            field!(ResponseHeader, encode_seconds, "f64", 1),
+            field!(ResponseHeader, payload_bytes, "u64", 1),
+            field!(ResponseHeader, message, "u8", MESSAGE_CAPACITY),
+            field!(ResponseHeader, sections, "SectionEntry", MAX_SECTIONS),
+        ],
+    }
+}
+
+/// The layout of this build of the protocol.
+pub fn wire_layout() -> WireLayout {
+    WireLayout {
+        protocol_version: PROTOCOL_VERSION,
+        request_magic: REQUEST_MAGIC,
+        response_magic: RESPONSE_MAGIC,
+        max_sections: MAX_SECTIONS,
+        max_ndim: MAX_NDIM,
+        section_align: SECTION_ALIGN,
+        message_capacity: MESSAGE_CAPACITY,
+        payload_element: "u64",
+        structs: BTreeMap::from([
+            ("SectionEntry", section_entry()),
+            ("RequestHeader", request_header()),
+            ("ResponseHeader", response_header()),
+        ]),
+        dtypes: DType::ALL.iter().map(|d| (d.name(), d.code())).collect(),
+        fields: FieldId::ALL.iter().map(|f| (f.name(), f.code())).collect(),
+        error_codes: ErrorCode::ALL
+            .iter()
+            .map(|e| (e.name(), e.code()))
+            .collect(),
+        objectives: Objective::ALL
+            .iter()
+            .map(|o| (o.name(), o.code()))
+            .collect(),
+        kinds: RequestKind::ALL
+            .iter()
+            .map(|k| (k.name(), k.code()))
+            .collect(),
+        modes: BTreeMap::from([("exact", ComputeMode::Exact.code())]),
+        services: ServiceNames::template(),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn fields_tile_each_struct_without_gaps() {
+        let layout = wire_layout();
+        for (name, s) in &layout.structs {
+            let mut end = 0;
+            for f in &s.fields {
+                assert_eq!(f.offset, end, "{name}.{} leaves a gap or overlaps", f.name);
+                let elem = match f.r#type {
+                    "u8" => 1,
+                    "u32" => 4,
+                    "u64" | "f64" => 8,
+                    "SectionEntry" => size_of::<SectionEntry>(),
+                    other => panic!("unknown element type {other}"),
+                };
+                end += elem * f.count;
+            }
+            assert_eq!(end, s.size, "{name} has trailing padding");
+        }
+    }
+
+    #[test]
+    fn codes_are_unique() {
+        let layout = wire_layout();
+        let mut codes: Vec<u32> = layout.fields.values().copied().collect();
+        codes.sort();
+        codes.dedup();
+        assert_eq!(codes.len(), layout.fields.len());
+        let mut codes: Vec<u32> = layout.error_codes.values().copied().collect();
+        codes.sort();
+        codes.dedup();
+        assert_eq!(codes.len(), layout.error_codes.len());
+    }
+}

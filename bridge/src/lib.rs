@@ -1,0 +1,24 @@
+//! # amf-bridge: the wire contract of amf-selector
+//!
+//! One source of truth for everything that crosses shared memory between a fine-tuning job and
+//! the selector: the `#[repr(C)]` request and response headers, the section table that addresses
+//! the named arrays of a request inside one payload, validation of every count, offset, length,
+//! dtype, dimension and value, the iceoryx2 service names and QoS, and a Rust client.
+//!
+//! The bridge does no linear algebra: it turns a payload into typed borrowed views
+//! ([`view::RankRequestView`]) and an engine answer ([`outcome::RankOutcome`]) back into a
+//! response.
+
+pub mod client;
+pub mod decode;
+pub mod error;
+pub mod layout;
+pub mod limits;
+pub mod outcome;
+pub mod request;
+pub mod response;
+pub mod sections;
+pub mod service;
+pub mod transport;
+pub mod view;
+pub mod wire;

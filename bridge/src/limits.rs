@@ -1,0 +1,53 @@
+//! Limits the selector enforces on every request, and defaults of the math parameters.
+
+use serde::{Deserialize, Serialize};
+
+/// Upper bounds on a request; exceeding one is a `limit_exceeded` error naming the limit.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct Limits {
+    /// Largest request payload in bytes.
+    pub max_request_bytes: u64,
+    /// Largest number of rows of any one matrix (targets, candidates, conditioning).
+    pub max_rows: u64,
+    /// Largest embedding dimension d.
+    pub max_dim: u64,
+    /// Largest number of tasks T.
+    pub max_tasks: u32,
+    /// Largest number of candidate blocks K.
+    pub max_blocks: u64,
+    /// Largest batch size B.
+    pub max_batch: u32,
+}
+
+impl Default for Limits {
+    fn default() -> Self {
+        Self {
+            max_request_bytes: 1 << 30,
+            max_rows: 1 << 22,
+            max_dim: 1 << 14,
+            max_tasks: 1 << 16,
+            max_blocks: 1 << 20,
+            max_batch: 1024,
+        }
+    }
+}
+
+/// Values used when a request leaves a parameter at 0 ("selector default").
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ParamDefaults {
+    /// Demonstration noise ρ².
+    pub noise_var: f64,
+    /// Prior variance σ_p².
+    pub prior_var: f64,
+}
+
+impl Default for ParamDefaults {
+    fn default() -> Self {
+        Self {
+            noise_var: 0.1,
+            prior_var: 1.0,
+        }
+    }
+}

@@ -1,0 +1,65 @@
+//! What the engine answers: the ranking, the picks, per-task diagnostics and timings.
+
+use serde::{Deserialize, Serialize};
+
+/// One ranked task and its score at the first greedy step.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct RankedTask {
+    pub task: u32,
+    pub score: f64,
+}
+
+/// Per-task diagnostics, one entry per task id `0..n_tasks`.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct TaskDiagnostics {
+    pub task: u32,
+    /// Mean posterior variance (before any pick) of the task's target rows; NaN if it has none
+    /// or the request carried no `target_tasks`.
+    pub mean_posterior_variance: f64,
+    /// Effective sample size of the task's importance weights; NaN for generic requests.
+    pub effective_sample_size: f64,
+    /// Number of target rows of the task (0 without `target_tasks`).
+    pub n_targets: u32,
+}
+
+/// How the scores were computed.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ComputeMode {
+    /// Exact posterior over every target row.
+    Exact,
+}
+
+impl ComputeMode {
+    pub fn code(self) -> u32 {
+        match self {
+            ComputeMode::Exact => 0,
+        }
+    }
+    pub fn from_code(code: u32) -> Option<Self> {
+        (code == 0).then_some(ComputeMode::Exact)
+    }
+}
+
+/// Wall-clock time of each phase, in microseconds.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct Timings {
+    /// Validating the request and building views.
+    pub decode_us: f64,
+    /// The engine.
+    pub compute_us: f64,
+    /// Writing the response.
+    pub encode_us: f64,
+}
+
+/// The answer to a `rank` request.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RankOutcome {
+    /// Ranked tasks, score descending, ties to the smaller task id.
+    pub ranking: Vec<RankedTask>,
+    /// The batch of `batch_size` tasks to request, in pick order.
+    pub picks: Vec<u32>,
+    pub diagnostics: Vec<TaskDiagnostics>,
+    pub mode: ComputeMode,
+    pub timings: Timings,
+}

@@ -1,0 +1,152 @@
+//! Responses: an answer or an error, written by the selector and read by the Rust client.
+
+use crate::error::{fail, WireError};
+use crate::outcome::{ComputeMode, RankOutcome, RankedTask, TaskDiagnostics, Timings};
+use crate::sections::{SectionTable, SectionWriter};
+use crate::wire::{
+    ErrorCode, FieldId, ResponseHeader, MESSAGE_CAPACITY, PROTOCOL_VERSION, RESPONSE_MAGIC,
+};
+
+/// Fields a response may carry.
+pub fn is_response_field(field: FieldId) -> bool {
+    (32..64).contains(&field.code())
+}
+
+fn empty_header(request_id: u64) -> ResponseHeader {
+    let mut header: ResponseHeader = bytemuck::Zeroable::zeroed();
+    header.magic = RESPONSE_MAGIC;
+    header.protocol_version = PROTOCOL_VERSION;
+    header.request_id = request_id;
+    header
+}
+
+/// Copies `message` into the fixed buffer, cutting at a UTF-8 boundary if it is too long.
+fn write_message(buffer: &mut [u8; MESSAGE_CAPACITY], message: &str) {
+    let mut end = message.len().min(MESSAGE_CAPACITY - 1);
+    while !message.is_char_boundary(end) {
+        end -= 1;
+    }
+    buffer[..end].copy_from_slice(&message.as_bytes()[..end]);
+}
+
+/// The header of an error response (its payload is empty).
+pub fn error_response(request_id: u64, error: &WireError) -> ResponseHeader {
+    let mut header = empty_header(request_id);
+    header.status = error.code.code();
+    header.error_field = error.field.code();
+    write_message(&mut header.message, &error.message);
+    header
+}
+
+/// The header and payload words of a successful response.
+pub fn encode_outcome(request_id: u64, outcome: &RankOutcome) -> (ResponseHeader, Vec<u64>) {
+    let mut writer = SectionWriter::new();
+    let n = outcome.ranking.len();
+    let tasks: Vec<u32> = outcome.ranking.iter().map(|r| r.task).collect();
+    let scores: Vec<f64> = outcome.ranking.iter().map(|r| r.score).collect();
+    writer.push_u32(FieldId::RankingTask, &[n], &tasks);
+    writer.push_f64(FieldId::RankingScore, &[n], &scores);
+    writer.push_u32(FieldId::Picks, &[outcome.picks.len()], &outcome.picks);
+    let t = outcome.diagnostics.len();
+    let column = |f: fn(&TaskDiagnostics) -> f64| -> Vec<f64> {
+        outcome.diagnostics.iter().map(f).collect()
+    };
+    writer.push_f64(
+        FieldId::DiagMeanVariance,
+        &[t],
+        &column(|d| d.mean_posterior_variance),
+    );
+    writer.push_f64(
+        FieldId::DiagEffectiveSampleSize,
+        &[t],
+        &column(|d| d.effective_sample_size),
+    );
+    let counts: Vec<u32> = outcome.diagnostics.iter().map(|d| d.n_targets).collect();
+    writer.push_u32(FieldId::DiagTargetCount, &[t], &counts);
+
+    let mut header = empty_header(request_id);
+    header.mode = outcome.mode.code();
+    header.decode_seconds = outcome.timings.decode_us * 1e-6;
+    header.compute_seconds = outcome.timings.compute_us * 1e-6;
+    header.encode_seconds = outcome.timings.encode_us * 1e-6;
+    header.payload_bytes = writer.payload_bytes();
+    let (payload, sections, n_sections) = writer.finish();
+    header.sections = sections;
+    header.n_sections = n_sections;
+    (header, payload)
+}
+
+/// The message of a response header (up to the first NUL).
+pub fn message_of(header: &ResponseHeader) -> String {
+    let end = header
+        .message
+        .iter()
+        .position(|&b| b == 0)
+        .unwrap_or(MESSAGE_CAPACITY);
+    String::from_utf8_lossy(&header.message[..end]).into_owned()
+}
+
+/// Reads a response: `Ok(outcome)`, or the selector's error as `Err`.
+pub fn decode_response(header: &ResponseHeader, payload: &[u8]) -> Result<RankOutcome, WireError> {
+    if header.magic != RESPONSE_MAGIC {
+        return fail(
+            ErrorCode::BadMagic,
+            FieldId::Header,
+            "response magic is wrong: not an amf-selector response",
+        );
+    }
+    if header.status != 0 {
+        let code = ErrorCode::from_code(header.status).unwrap_or(ErrorCode::Internal);
+        let field = FieldId::from_code(header.error_field).unwrap_or(FieldId::Header);
+        return Err(WireError::new(code, field, message_of(header)));
+    }
+    let table = SectionTable::parse(
+        &header.sections,
+        header.n_sections,
+        payload,
+        header.payload_bytes,
+        is_response_field,
+    )?;
+    let tasks = table.require(FieldId::RankingTask)?.u32()?;
+    let scores = table.require(FieldId::RankingScore)?.f64()?;
+    if tasks.len() != scores.len() {
+        return fail(
+            ErrorCode::BadShape,
+            FieldId::RankingScore,
+            "ranking_score and ranking_task differ in length",
+        );
+    }
+    let picks = table.require(FieldId::Picks)?.u32()?.to_vec();
+    let mean_var = table.require(FieldId::DiagMeanVariance)?.f64()?;
+    let ess = table.require(FieldId::DiagEffectiveSampleSize)?.f64()?;
+    let counts = table.require(FieldId::DiagTargetCount)?.u32()?;
+    if mean_var.len() != ess.len() || ess.len() != counts.len() {
+        return fail(
+            ErrorCode::BadShape,
+            FieldId::DiagMeanVariance,
+            "diagnostic arrays differ in length",
+        );
+    }
+    Ok(RankOutcome {
+        ranking: tasks
+            .iter()
+            .zip(scores)
+            .map(|(&task, &score)| RankedTask { task, score })
+            .collect(),
+        picks,
+        diagnostics: (0..counts.len())
+            .map(|i| TaskDiagnostics {
+                task: i as u32,
+                mean_posterior_variance: mean_var[i],
+                effective_sample_size: ess[i],
+                n_targets: counts[i],
+            })
+            .collect(),
+        mode: ComputeMode::from_code(header.mode).unwrap_or(ComputeMode::Exact),
+        timings: Timings {
+            decode_us: header.decode_seconds * 1e6,
+            compute_us: header.compute_seconds * 1e6,
+            encode_us: header.encode_seconds * 1e6,
+        },
+    })
+}

@@ -1,0 +1,289 @@
+//! The `#[repr(C)]` structs and codes that cross shared memory.
+//!
+//! This file is the single source of truth of the layout. The Python client mirrors it with
+//! ctypes and a test compares the mirror field by field against `amf-selector wire-layout
+//! --json`, which is generated from these definitions (see [`crate::layout`]). iceoryx2 checks
+//! only the type name, size and alignment of each header, so a reordered field would otherwise
+//! corrupt data silently.
+//!
+//! A request is a [`RequestHeader`] (the iceoryx2 user header) and a payload of `u64` words
+//! (8-byte aligned in shared memory). The header's section table says where each named array
+//! lies in the payload: byte offset (a multiple of [`SECTION_ALIGN`]), dtype, shape and byte
+//! length. A response is a [`ResponseHeader`] and a payload laid out the same way.
+
+use iceoryx2::prelude::ZeroCopySend;
+
+/// `b"AMFq"` read as a little-endian u32: the first field of every request header.
+pub const REQUEST_MAGIC: u32 = u32::from_le_bytes(*b"AMFq");
+/// `b"AMFr"` read as a little-endian u32: the first field of every response header.
+pub const RESPONSE_MAGIC: u32 = u32::from_le_bytes(*b"AMFr");
+/// Bumped on every incompatible change of anything in this file.
+pub const PROTOCOL_VERSION: u32 = 1;
+/// Capacity of a header's section table.
+pub const MAX_SECTIONS: usize = 16;
+/// Every section starts at a multiple of this many bytes from the payload start.
+pub const SECTION_ALIGN: u64 = 64;
+/// Capacity of the response's UTF-8 message (NUL padded).
+pub const MESSAGE_CAPACITY: usize = 256;
+/// Maximum number of dimensions of a section.
+pub const MAX_NDIM: usize = 3;
+
+/// Where one named array lies in the payload.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ZeroCopySend, bytemuck::Pod, bytemuck::Zeroable)]
+#[type_name("amf::SectionEntry")]
+#[repr(C)]
+pub struct SectionEntry {
+    /// A [`FieldId`] code.
+    pub field: u32,
+    /// A [`DType`] code.
+    pub dtype: u32,
+    /// Number of dimensions used in `shape` (0 = scalar, up to [`MAX_NDIM`]).
+    pub ndim: u32,
+    pub reserved: u32,
+    /// Extent of each dimension; unused dimensions are 0.
+    pub shape: [u64; MAX_NDIM],
+    /// Byte offset from the payload start, a multiple of [`SECTION_ALIGN`].
+    pub offset: u64,
+    /// Byte length; must equal the product of `shape` times the dtype's size.
+    pub nbytes: u64,
+}
+
+/// The iceoryx2 user header of a request.
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend, bytemuck::Pod, bytemuck::Zeroable)]
+#[type_name("amf::RequestHeader")]
+#[repr(C)]
+pub struct RequestHeader {
+    /// [`REQUEST_MAGIC`].
+    pub magic: u32,
+    /// [`PROTOCOL_VERSION`] of the client.
+    pub protocol_version: u32,
+    /// Chosen by the client, echoed in the response.
+    pub request_id: u64,
+    /// A [`RequestKind`] code.
+    pub kind: u32,
+    /// An [`crate::view::Objective`] code.
+    pub objective: u32,
+    /// Demonstration noise ρ²; 0 selects the configured default.
+    pub noise_var: f64,
+    /// Prior variance σ_p²; 0 selects the configured default.
+    pub prior_var: f64,
+    /// Seed of randomised objectives.
+    pub seed: u64,
+    /// Importance-weight temperature τ (pool requests); 0 selects 1.
+    pub temperature: f64,
+    /// Number of picks B; 0 selects 1.
+    pub batch_size: u32,
+    /// Number of tasks T.
+    pub n_tasks: u32,
+    /// 1: normalise the kernel by the mean squared target norm; 0: do not.
+    pub normalize: u32,
+    /// Proxies kept per task (pool requests); 0 keeps all.
+    pub max_proxies: u32,
+    /// Number of used entries of `sections`.
+    pub n_sections: u32,
+    pub reserved: u32,
+    /// Bytes of the payload the client filled (at most the loaned slice's bytes).
+    pub payload_bytes: u64,
+    pub sections: [SectionEntry; MAX_SECTIONS],
+}
+
+/// The iceoryx2 user header of a response.
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend, bytemuck::Pod, bytemuck::Zeroable)]
+#[type_name("amf::ResponseHeader")]
+#[repr(C)]
+pub struct ResponseHeader {
+    /// [`RESPONSE_MAGIC`].
+    pub magic: u32,
+    /// [`PROTOCOL_VERSION`] of the selector.
+    pub protocol_version: u32,
+    /// The request's `request_id`.
+    pub request_id: u64,
+    /// An [`ErrorCode`] code; 0 is success.
+    pub status: u32,
+    /// The [`FieldId`] an error is about (0 if none).
+    pub error_field: u32,
+    /// A [`crate::outcome::ComputeMode`] code.
+    pub mode: u32,
+    /// Number of used entries of `sections`.
+    pub n_sections: u32,
+    /// Seconds spent validating the request.
+    pub decode_seconds: f64,
+    /// Seconds spent in the engine.
+    pub compute_seconds: f64,
+    /// Seconds spent writing the response.
+    pub encode_seconds: f64,
+    /// Bytes of the payload the selector filled.
+    pub payload_bytes: u64,
+    /// UTF-8 error message, NUL padded.
+    pub message: [u8; MESSAGE_CAPACITY],
+    pub sections: [SectionEntry; MAX_SECTIONS],
+}
+
+/// Element type of a section.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum DType {
+    F32,
+    U32,
+    F64,
+}
+
+impl DType {
+    pub const ALL: [DType; 3] = [DType::F32, DType::U32, DType::F64];
+    pub fn code(self) -> u32 {
+        match self {
+            DType::F32 => 1,
+            DType::U32 => 2,
+            DType::F64 => 3,
+        }
+    }
+    pub fn from_code(code: u32) -> Option<Self> {
+        Self::ALL.into_iter().find(|d| d.code() == code)
+    }
+    pub fn size(self) -> u64 {
+        match self {
+            DType::F32 | DType::U32 => 4,
+            DType::F64 => 8,
+        }
+    }
+    pub fn name(self) -> &'static str {
+        match self {
+            DType::F32 => "f32",
+            DType::U32 => "u32",
+            DType::F64 => "f64",
+        }
+    }
+}
+
+/// What a request asks for.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum RequestKind {
+    /// The generic request of DESIGN.md §3.
+    Rank,
+}
+
+impl RequestKind {
+    pub const ALL: [RequestKind; 1] = [RequestKind::Rank];
+    pub fn code(self) -> u32 {
+        match self {
+            RequestKind::Rank => 1,
+        }
+    }
+    pub fn from_code(code: u32) -> Option<Self> {
+        Self::ALL.into_iter().find(|k| k.code() == code)
+    }
+    pub fn name(self) -> &'static str {
+        match self {
+            RequestKind::Rank => "rank",
+        }
+    }
+}
+
+macro_rules! field_ids {
+    ($($variant:ident = $code:literal, $name:literal;)*) => {
+        /// The named arrays and parameters of the wire contract (DESIGN.md §3).
+        #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+        pub enum FieldId { $($variant,)* }
+
+        impl FieldId {
+            pub const ALL: &'static [FieldId] = &[$(FieldId::$variant,)*];
+            pub fn code(self) -> u32 { match self { $(FieldId::$variant => $code,)* } }
+            pub fn from_code(code: u32) -> Option<Self> {
+                match code { $($code => Some(FieldId::$variant),)* _ => None }
+            }
+            /// The field's name: npz key, Python keyword and JSON name.
+            pub fn name(self) -> &'static str { match self { $(FieldId::$variant => $name,)* } }
+            pub fn from_name(name: &str) -> Option<Self> {
+                match name { $($name => Some(FieldId::$variant),)* _ => None }
+            }
+        }
+    };
+}
+
+field_ids! {
+    // Request arrays.
+    Conditioning = 1, "conditioning";
+    Targets = 2, "targets";
+    TargetWeights = 3, "target_weights";
+    TargetTasks = 4, "target_tasks";
+    Candidates = 5, "candidates";
+    CandidateBlock = 6, "candidate_block";
+    BlockTask = 7, "block_task";
+    BlockWeight = 8, "block_weight";
+    TaskCounts = 9, "task_counts";
+    // Response arrays.
+    RankingTask = 32, "ranking_task";
+    RankingScore = 33, "ranking_score";
+    Picks = 34, "picks";
+    DiagMeanVariance = 35, "diag_mean_variance";
+    DiagEffectiveSampleSize = 36, "diag_effective_sample_size";
+    DiagTargetCount = 37, "diag_target_count";
+    // Header fields and parameters, named by errors.
+    Header = 64, "header";
+    Payload = 65, "payload";
+    Kind = 66, "kind";
+    ObjectiveParam = 67, "objective";
+    NoiseVar = 68, "noise_var";
+    PriorVar = 69, "prior_var";
+    Normalize = 70, "normalize";
+    BatchSize = 71, "batch_size";
+    Seed = 72, "seed";
+    NTasks = 73, "n_tasks";
+    Temperature = 74, "temperature";
+    MaxProxies = 75, "max_proxies";
+}
+
+macro_rules! error_codes {
+    ($($variant:ident = $code:literal, $name:literal, $doc:literal;)*) => {
+        /// Status of a response. Every error names a field and, where one applies, the limit.
+        #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+        pub enum ErrorCode { $(#[doc = $doc] $variant,)* }
+
+        impl ErrorCode {
+            pub const ALL: &'static [ErrorCode] = &[$(ErrorCode::$variant,)*];
+            pub fn code(self) -> u32 { match self { $(ErrorCode::$variant => $code,)* } }
+            pub fn from_code(code: u32) -> Option<Self> {
+                match code { $($code => Some(ErrorCode::$variant),)* _ => None }
+            }
+            pub fn name(self) -> &'static str { match self { $(ErrorCode::$variant => $name,)* } }
+            pub fn description(self) -> &'static str { match self { $(ErrorCode::$variant => $doc,)* } }
+        }
+    };
+}
+
+error_codes! {
+    Ok = 0, "ok", "success";
+    BadMagic = 1, "bad_magic", "the header does not start with the protocol's magic number";
+    VersionMismatch = 2, "version_mismatch", "client and selector speak different protocol versions";
+    BadParameter = 3, "bad_parameter", "a scalar parameter is out of range or unknown";
+    BadSection = 4, "bad_section", "a section's offset, length or alignment is inconsistent with the payload";
+    MissingField = 5, "missing_field", "a required array is absent";
+    DuplicateField = 6, "duplicate_field", "an array appears twice in the section table";
+    BadDtype = 7, "bad_dtype", "an array has the wrong element type";
+    BadShape = 8, "bad_shape", "an array's dimensions disagree with the contract or with each other";
+    NonFinite = 9, "non_finite", "an array holds NaN or Inf";
+    NegativeValue = 10, "negative_value", "a weight or variance is negative";
+    OutOfRange = 11, "out_of_range", "an id or index is out of range";
+    LimitExceeded = 12, "limit_exceeded", "the request exceeds a configured limit";
+    Unsupported = 13, "unsupported", "the request kind or option is not supported by this selector";
+    Numerical = 14, "numerical", "the posterior could not be computed stably";
+    Internal = 15, "internal", "the selector failed internally; the request was not answered with a result";
+}
+
+// iceoryx2 initialises user headers with `Default` when it loans a sample.
+impl Default for RequestHeader {
+    fn default() -> Self {
+        bytemuck::Zeroable::zeroed()
+    }
+}
+
+impl Default for ResponseHeader {
+    fn default() -> Self {
+        bytemuck::Zeroable::zeroed()
+    }
+}
+
+impl Default for SectionEntry {
+    fn default() -> Self {
+        Self::zeroed()
+    }
+}
