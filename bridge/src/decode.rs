@@ -14,6 +14,18 @@ pub fn is_request_field(field: FieldId) -> bool {
     (1..32).contains(&field.code())
 }
 
+/// Checks a `ping`: the envelope and the section table, not the values.
+pub fn decode_ping(header: &RequestHeader, payload: &[u8], limits: &Limits) -> Result<(), WireError> {
+    check_envelope(header, limits)?;
+    SectionTable::parse(&header.sections, header.n_sections, payload, header.payload_bytes, is_request_field)?;
+    Ok(())
+}
+
+/// The kind of a request whose envelope is valid.
+pub fn request_kind(header: &RequestHeader) -> Option<RequestKind> {
+    RequestKind::from_code(header.kind)
+}
+
 /// Checks `header` and `payload` completely and returns typed views into `payload`.
 pub fn decode_request<'a>(
     header: &'a RequestHeader,
@@ -22,6 +34,9 @@ pub fn decode_request<'a>(
     defaults: &ParamDefaults,
 ) -> Result<RankRequestView<'a>, WireError> {
     check_envelope(header, limits)?;
+    if request_kind(header) != Some(RequestKind::Rank) {
+        return fail(ErrorCode::Unsupported, FieldId::Kind, "this is not a rank request");
+    }
     let table = SectionTable::parse(
         &header.sections,
         header.n_sections,

@@ -38,6 +38,11 @@ pub fn error_response(request_id: u64, error: &WireError) -> ResponseHeader {
     header
 }
 
+/// The header of a successful answer without results (a `ping`).
+pub fn empty_success(request_id: u64) -> ResponseHeader {
+    empty_header(request_id)
+}
+
 /// The header and payload words of a successful response.
 pub fn encode_outcome(request_id: u64, outcome: &RankOutcome) -> (ResponseHeader, Vec<u64>) {
     let mut writer = SectionWriter::new();

@@ -159,13 +159,17 @@ impl DType {
 pub enum RequestKind {
     /// The generic request of DESIGN.md §3.
     Rank,
+    /// Checks the envelope and the section table, does no math and answers with an empty
+    /// success: a health check, and the probe of the transport benchmark.
+    Ping,
 }
 
 impl RequestKind {
-    pub const ALL: [RequestKind; 1] = [RequestKind::Rank];
+    pub const ALL: [RequestKind; 2] = [RequestKind::Rank, RequestKind::Ping];
     pub fn code(self) -> u32 {
         match self {
             RequestKind::Rank => 1,
+            RequestKind::Ping => 2,
         }
     }
     pub fn from_code(code: u32) -> Option<Self> {
@@ -174,6 +178,7 @@ impl RequestKind {
     pub fn name(self) -> &'static str {
         match self {
             RequestKind::Rank => "rank",
+            RequestKind::Ping => "ping",
         }
     }
 }

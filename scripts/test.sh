@@ -1,0 +1,18 @@
+#!/usr/bin/env bash
+# The whole test suite, as CI runs it: set-up, lints, Rust unit and multi-process tests, pytest.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+bash scripts/setup.sh
+
+echo "==> cargo fmt --check"
+cargo fmt --all -- --check
+echo "==> cargo clippy -D warnings"
+cargo clippy --release --workspace --all-targets --quiet -- -D warnings
+echo "==> ruff"
+.venv/bin/ruff check python tests/python
+.venv/bin/ruff format --check python tests/python
+
+echo "==> cargo test (release)"
+cargo test --release --workspace
+echo "==> pytest"
+AMF_SELECTOR_BIN="$PWD/target/release/amf-selector" .venv/bin/python -m pytest tests/python -q

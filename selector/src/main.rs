@@ -1,0 +1,115 @@
+//! `amf-selector`: tells a fine-tuning job which task to demonstrate next.
+//!
+//! Subcommands: `serve` (the long-lived iceoryx2 service), `rank` (the same engine on an `.npz`
+//! file), `wire-layout` (the wire contract as JSON, for clients in other languages) and
+//! `print-config` (the default configuration as TOML).
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use clap::{Parser, Subcommand};
+
+use amf_selector::config::Config;
+use amf_selector::handler::HandlerConfig;
+use amf_selector::{engine, offline, serve};
+
+/// Active Multi-task Fine-tuning task selector.
+#[derive(Debug, Parser)]
+#[command(name = "amf-selector", version, about, long_about = None)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+enum Command {
+    /// Serve rank requests over iceoryx2 shared memory until SIGINT/SIGTERM.
+    ///
+    /// Prints `ready instance=NAME` on stdout once clients can connect. Logs go to stderr;
+    /// set RUST_LOG (e.g. RUST_LOG=amf_selector=debug) for more.
+    Serve {
+        /// Instance name, [A-Za-z0-9_-]{1,64}; clients connect with the same name.
+        #[arg(long)]
+        instance: Option<String>,
+        /// TOML configuration file (see `amf-selector print-config`).
+        #[arg(long)]
+        config: Option<PathBuf>,
+    },
+    /// Rank one request stored in an .npz file and write the answer as JSON.
+    ///
+    /// npz keys are the wire field names (conditioning, targets, target_weights, target_tasks,
+    /// candidates, candidate_block, block_task, block_weight, task_counts) plus scalar
+    /// parameters as 0-d arrays (objective as a string, noise_var, prior_var, normalize,
+    /// batch_size, seed, n_tasks).
+    Rank {
+        /// The request (.npz).
+        #[arg(long)]
+        input: PathBuf,
+        /// Where to write the ranking (.json); `-` for stdout.
+        #[arg(long)]
+        output: PathBuf,
+        /// TOML configuration file (limits, defaults, threads).
+        #[arg(long)]
+        config: Option<PathBuf>,
+    },
+    /// Print the wire layout (structs, offsets, codes, service names).
+    WireLayout {
+        /// Print JSON (the only format; the flag makes scripts explicit).
+        #[arg(long)]
+        json: bool,
+    },
+    /// Print the default configuration as TOML.
+    PrintConfig,
+}
+
+fn init_logging() {
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
+    tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).init();
+}
+
+fn handler_config(config: &Config) -> HandlerConfig {
+    HandlerConfig {
+        limits: config.limits,
+        defaults: config.defaults,
+        engine: engine::EngineOptions { threads: config.engine.threads },
+    }
+}
+
+fn run(cli: Cli) -> Result<(), Box<dyn std::error::Error>> {
+    match cli.command {
+        Command::Serve { instance, config } => {
+            init_logging();
+            let mut config = Config::load(config.as_deref())?;
+            if let Some(instance) = instance {
+                config.service.instance = instance;
+            }
+            amf_bridge::service::validate_instance_name(&config.service.instance)?;
+            serve::serve(&config)?;
+        }
+        Command::Rank { input, output, config } => {
+            let config = Config::load(config.as_deref())?;
+            let outcome = offline::rank_file(&input, &handler_config(&config))?;
+            if output.as_os_str() == "-" {
+                println!("{}", serde_json::to_string_pretty(&outcome)?);
+            } else {
+                offline::write_json(&outcome, &output)?;
+            }
+        }
+        Command::WireLayout { json: _ } => {
+            println!("{}", serde_json::to_string_pretty(&amf_bridge::layout::wire_layout())?);
+        }
+        Command::PrintConfig => print!("{}", Config::default().to_toml()),
+    }
+    Ok(())
+}
+
+fn main() -> ExitCode {
+    match run(Cli::parse()) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("amf-selector: {e}");
+            ExitCode::from(2)
+        }
+    }
+}

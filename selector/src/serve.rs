@@ -1,0 +1,154 @@
+//! The long-lived service: blocks in an iceoryx2 WaitSet, answers every request, cleans up after
+//! crashed clients, and shuts down cleanly on SIGINT/SIGTERM (dropping the ports removes the
+//! shared-memory files).
+
+use std::io::Write;
+use std::path::Path;
+use std::time::Duration;
+
+use amf_bridge::transport::{Ipc, SelectorPorts};
+use iceoryx2::prelude::*;
+use iceoryx2::waitset::WaitSetRunResult;
+
+use crate::config::Config;
+use crate::handler::{answer, HandlerConfig};
+
+/// Why the service could not start or stopped with an error.
+#[derive(Debug, thiserror::Error)]
+pub enum ServeError {
+    #[error(
+        "{dir} has {free_mib} MiB free, but one request of limits.max_request_bytes = {need_mib} MiB \
+         must fit there (iceoryx2 keeps requests in shared memory; an overfull {dir} kills the writer \
+         with SIGBUS). Enlarge it (e.g. `docker run --shm-size=2g`, or `mount -o remount,size=2G {dir}`) \
+         or lower limits.max_request_bytes in the config"
+    )]
+    ShmTooSmall { dir: String, free_mib: u64, need_mib: u64 },
+    #[error("cannot inspect {dir}: {detail}")]
+    ShmUnreadable { dir: String, detail: String },
+    #[error("iceoryx2: {0}")]
+    Iceoryx(String),
+    #[error(transparent)]
+    Create(#[from] amf_bridge::transport::CreateError),
+}
+
+/// Free bytes of the filesystem behind `dir`.
+fn free_bytes(dir: &Path) -> Result<u64, ServeError> {
+    let stat = nix::sys::statvfs::statvfs(dir)
+        .map_err(|e| ServeError::ShmUnreadable { dir: dir.display().to_string(), detail: e.to_string() })?;
+    Ok(stat.blocks_available() as u64 * stat.fragment_size() as u64)
+}
+
+/// Refuses to start when shared memory cannot hold one maximal request and its answer.
+pub fn check_shm_capacity(dir: &Path, max_request_bytes: u64) -> Result<(), ServeError> {
+    let free = free_bytes(dir)?;
+    // The request plus headroom for responses and iceoryx2's management segments.
+    let need = max_request_bytes.saturating_add(16 << 20);
+    if free < need {
+        return Err(ServeError::ShmTooSmall {
+            dir: dir.display().to_string(),
+            free_mib: free >> 20,
+            need_mib: need.div_ceil(1 << 20),
+        });
+    }
+    Ok(())
+}
+
+/// Runs the service until SIGINT/SIGTERM.
+pub fn serve(config: &Config) -> Result<(), ServeError> {
+    let service = &config.service;
+    check_shm_capacity(&service.shm_dir, config.limits.max_request_bytes)?;
+    let handler = HandlerConfig {
+        limits: config.limits,
+        defaults: config.defaults,
+        engine: crate::engine::EngineOptions { threads: config.engine.threads },
+    };
+    let node = NodeBuilder::new()
+        .signal_handling_mode(SignalHandlingMode::HandleTerminationRequests)
+        .create::<Ipc>()
+        .map_err(|e| ServeError::Iceoryx(format!("cannot create node: {e:?}")))?;
+    // iceoryx2 installs its SIGINT/SIGTERM handler lazily, at the first check; check now so a
+    // signal that arrives right after start-up still shuts the service down cleanly.
+    if node.wait(Duration::ZERO).is_err() {
+        tracing::info!("termination requested during start-up");
+        return Ok(());
+    }
+    // A selector that was killed leaves its resources behind; a restart removes them first.
+    let cleanup = node.try_cleanup_dead_nodes();
+    tracing::debug!(?cleanup, "removed resources of dead nodes");
+    let ports = SelectorPorts::create(&node, &service.instance, &service.qos)?;
+
+    let waitset = WaitSetBuilder::new()
+        .create::<Ipc>()
+        .map_err(|e| ServeError::Iceoryx(format!("cannot create waitset: {e:?}")))?;
+    let requests = waitset
+        .attach_notification(&ports.request_ready)
+        .map_err(|e| ServeError::Iceoryx(format!("cannot attach listener: {e:?}")))?;
+    let cleanup_tick = waitset
+        .attach_interval(Duration::from_millis(service.cleanup_interval_ms))
+        .map_err(|e| ServeError::Iceoryx(format!("cannot attach interval: {e:?}")))?;
+
+    tracing::info!(instance = %service.instance, service = %ports.names.rank, threads = config.engine.threads, "serving");
+    println!("ready instance={}", service.instance);
+    let _ = std::io::stdout().flush();
+
+    let mut answered: u64 = 0;
+    let on_event = |id: WaitSetAttachmentId<Ipc>| {
+        if id.has_event_from(&requests) {
+            // Drain the listener or the WaitSet fires again at once.
+            let _ = ports.request_ready.try_wait(|_| {});
+            answered += serve_pending(&ports, &handler);
+        } else if id.has_event_from(&cleanup_tick) {
+            let state = node.try_cleanup_dead_nodes();
+            tracing::trace!(?state, "dead-node cleanup");
+            // A notification lost to a crashed client must not strand a request.
+            answered += serve_pending(&ports, &handler);
+        }
+        CallbackProgression::Continue
+    };
+    let result = waitset.wait_and_process(on_event);
+    match result {
+        Ok(WaitSetRunResult::TerminationRequest | WaitSetRunResult::Interrupt) => {
+            tracing::info!(answered, "shutting down on signal");
+        }
+        Ok(other) => tracing::info!(?other, answered, "event loop ended"),
+        Err(e) => return Err(ServeError::Iceoryx(format!("waitset failed: {e:?}"))),
+    }
+    Ok(())
+}
+
+/// Answers every request waiting at the server port; returns how many were answered.
+fn serve_pending(ports: &SelectorPorts, handler: &HandlerConfig) -> u64 {
+    let mut answered = 0;
+    loop {
+        let active = match ports.server.receive() {
+            Ok(Some(active)) => active,
+            Ok(None) => break,
+            Err(e) => {
+                tracing::error!(error = ?e, "receiving a request failed");
+                break;
+            }
+        };
+        let header = *active.user_header();
+        let payload: &[u8] = bytemuck::cast_slice(active.payload());
+        let (response_header, words) = answer(&header, payload, handler);
+        let sent = active
+            .loan_slice_uninit(words.len())
+            .map(|loan| loan.write_from_slice(&words))
+            .map_err(|e| format!("loan: {e:?}"))
+            .and_then(|mut response| {
+                *response.user_header_mut() = response_header;
+                response.send().map_err(|e| format!("send: {e:?}"))
+            });
+        match sent {
+            Ok(()) => answered += 1,
+            // The client may have died while we computed; nothing else to do.
+            Err(e) => tracing::warn!(request_id = header.request_id, error = %e, "could not send the response"),
+        }
+    }
+    if answered > 0 {
+        if let Err(e) = ports.response_ready.notify() {
+            tracing::warn!(error = ?e, "could not notify clients");
+        }
+    }
+    answered
+}
