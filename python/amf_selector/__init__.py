@@ -1,0 +1,56 @@
+"""Python client of amf-selector: which task to demonstrate next.
+
+amf-selector is a long-lived Rust sidecar that ranks tasks by Active Multi-task Fine-tuning
+(AMF). A fine-tuning job writes loss-gradient embeddings into iceoryx2 shared memory; the selector
+reads them in place and answers with a ranked list of tasks and the batch of tasks to request.
+
+Start a selector with ``amf-selector serve --instance NAME``, then::
+
+    import amf_selector
+
+    with amf_selector.Client("NAME") as client:
+        ranking = client.rank(
+            targets=targets,                  # f32[N, d] target-occupancy embeddings
+            candidates=candidates,            # f32[R, d] rows of all candidate blocks
+            candidate_block=candidate_block,  # u32[R] block of each candidate row
+            block_task=block_task,            # u32[K] task of each block
+            conditioning=demonstrated,        # f32[n_D, d] states already demonstrated
+            batch_size=4,
+        )
+    print(ranking.summary())
+
+The same request can be stored with :func:`save_request` and ranked offline with
+``amf-selector rank --input request.npz --output ranking.json`` (read back with
+:func:`load_ranking`).
+"""
+
+from .client import Client, RequestLoan
+from .errors import (
+    ProtocolError,
+    RequestRejected,
+    SelectorError,
+    SelectorNotRunning,
+    SelectorTimeout,
+)
+from .npz import load_request, save_request
+from .result import Ranking, TaskDiagnostics, load_ranking
+from .wire import Objective
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "Client",
+    "Objective",
+    "ProtocolError",
+    "Ranking",
+    "RequestLoan",
+    "RequestRejected",
+    "SelectorError",
+    "SelectorNotRunning",
+    "SelectorTimeout",
+    "TaskDiagnostics",
+    "__version__",
+    "load_ranking",
+    "load_request",
+    "save_request",
+]

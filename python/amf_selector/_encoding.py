@@ -1,0 +1,575 @@
+"""The one encoder and decoder of ``rank`` requests, shared by every client path.
+
+:meth:`amf_selector.Client.rank`, :meth:`amf_selector.Client.loan` and the npz helpers all go
+through this module: input checking (what cannot be encoded at all is refused here; everything
+else is left to the selector's validation), the section layout, the header, and the decoding of
+responses. Nothing here touches iceoryx2; the client hands in raw addresses.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from .errors import ProtocolError, RequestRejected
+from .result import Ranking, TaskDiagnostics
+from .wire import (
+    MAX_NDIM,
+    MAX_SECTIONS,
+    PAYLOAD_WORD_BYTES,
+    PROTOCOL_VERSION,
+    REQUEST_MAGIC,
+    REQUEST_SECTIONS,
+    RESPONSE_MAGIC,
+    DType,
+    ErrorCode,
+    Field,
+    Kind,
+    Mode,
+    Objective,
+    RequestHeader,
+    ResponseHeader,
+    SectionSpec,
+    align_up,
+)
+
+U32_LIMIT = 1 << 32
+U64_LIMIT = 1 << 64
+
+#: Request array names in payload order.
+ARRAY_NAMES: tuple[str, ...] = tuple(spec.field.wire_name for spec in REQUEST_SECTIONS)
+#: Arrays every request must carry.
+REQUIRED_ARRAYS: tuple[str, ...] = ("targets", "candidates", "candidate_block", "block_task")
+_SPECS: dict[str, SectionSpec] = {spec.field.wire_name: spec for spec in REQUEST_SECTIONS}
+
+_SHAPE_TEXT = {
+    "conditioning": "(n_D, d)",
+    "targets": "(N, d)",
+    "target_weights": "(N,)",
+    "target_tasks": "(N,)",
+    "candidates": "(R, d)",
+    "candidate_block": "(R,)",
+    "block_task": "(K,)",
+    "block_weight": "(K,)",
+    "task_counts": "(T,)",
+}
+
+
+def expected_text(name: str) -> str:
+    """Describe the contract of array ``name``, e.g. ``"float32 array of shape (N, d)"``."""
+    spec = _SPECS[name]
+    kind = "float32" if spec.dtype is DType.F32 else "uint32"
+    return f"{kind} array of shape {_SHAPE_TEXT[name]}"
+
+
+# ----------------------------------------------------------------------------------------------
+# Input arrays
+
+
+def as_array(name: str, value: Any) -> np.ndarray:
+    """Convert one input to a numpy array without copying and check what must be encodable.
+
+    Floating fields accept any real dtype and memory order (they are converted once, when
+    written into shared memory). Integer fields must have an integer dtype and values in
+    ``[0, 2**32)``. The number of dimensions must match the contract. Lengths that disagree
+    between arrays, NaN, negative weights and out-of-range ids are left to the selector, whose
+    answer names the field.
+
+    Parameters
+    ----------
+    name : str
+        The field name (``"targets"``, ``"block_task"``, ...).
+    value : array_like
+        A numpy array or anything :func:`numpy.asarray` accepts (CPU torch tensors, JAX arrays).
+
+    Returns
+    -------
+    numpy.ndarray
+        A view of (or, for non-numpy inputs, the array made from) ``value``.
+
+    Raises
+    ------
+    TypeError
+        If ``value`` cannot be turned into a numpy array (e.g. a CUDA tensor).
+    ValueError
+        If the dtype or number of dimensions cannot be encoded, naming ``name``.
+    """
+    spec = _SPECS[name]
+    try:
+        array = np.asarray(value)
+    except (TypeError, RuntimeError) as err:
+        raise TypeError(
+            f"{name}: cannot read {type(value).__name__} as a numpy array ({err}); pass a CPU "
+            "array (e.g. tensor.detach().cpu()) or write into the views of Client.loan()"
+        ) from err
+    want_ndim = len(spec.dims)
+    if array.ndim != want_ndim:
+        raise ValueError(
+            f"{name} must be a {expected_text(name)}; got {array.ndim}-D shape {array.shape}"
+        )
+    kind = array.dtype.kind
+    if spec.dtype is DType.F32:
+        if kind not in "fiu":
+            raise ValueError(
+                f"{name} must be a {expected_text(name)} of real numbers; got dtype {array.dtype}"
+            )
+    else:
+        if kind not in "iu":
+            raise ValueError(
+                f"{name} must be a {expected_text(name)} of non-negative integers (an integer "
+                f"dtype); got dtype {array.dtype}"
+            )
+        if array.size:
+            low, high = int(array.min()), int(array.max())
+            if low < 0:
+                raise ValueError(
+                    f"{name} must be a {expected_text(name)} of non-negative integers; "
+                    f"got minimum {low}"
+                )
+            if high >= U32_LIMIT:
+                raise ValueError(
+                    f"{name} must be a {expected_text(name)} with values < 2**32; "
+                    f"got maximum {high}"
+                )
+    return array
+
+
+def prepare_arrays(fields: Mapping[str, Any]) -> dict[str, np.ndarray]:
+    """Check every given array (``None`` means absent) and the presence of required ones.
+
+    Parameters
+    ----------
+    fields : mapping of str to array_like or None
+        Request arrays by field name.
+
+    Returns
+    -------
+    dict of str to numpy.ndarray
+        The present arrays, in payload order. An empty ``conditioning`` counts as absent.
+
+    Raises
+    ------
+    TypeError, ValueError
+        As :func:`as_array`, or when a required array is missing or a name is unknown.
+    """
+    unknown = set(fields) - set(ARRAY_NAMES)
+    if unknown:
+        raise TypeError(f"unknown request arrays: {sorted(unknown)}; known are {ARRAY_NAMES}")
+    arrays: dict[str, np.ndarray] = {}
+    for name in ARRAY_NAMES:
+        value = fields.get(name)
+        if value is None:
+            if name in REQUIRED_ARRAYS:
+                raise ValueError(f"{name} is required: a {expected_text(name)}")
+            continue
+        array = as_array(name, value)
+        if name == "conditioning" and array.shape[0] == 0:
+            continue
+        arrays[name] = array
+    return arrays
+
+
+def default_n_tasks(arrays: Mapping[str, np.ndarray]) -> int:
+    """Return ``len(task_counts)`` if given, else 1 + the largest task id (0 if none)."""
+    if "task_counts" in arrays:
+        return int(arrays["task_counts"].shape[0])
+    top = -1
+    for name in ("block_task", "target_tasks"):
+        array = arrays.get(name)
+        if array is not None and array.size:
+            top = max(top, int(array.max()))
+    return top + 1
+
+
+# ----------------------------------------------------------------------------------------------
+# Scalar parameters
+
+
+@dataclass(frozen=True)
+class RankParams:
+    """Scalar parameters of a ``rank`` request, as they go on the wire.
+
+    ``noise_var``/``prior_var`` of 0 select the selector's configured defaults.
+    """
+
+    objective: Objective
+    noise_var: float
+    prior_var: float
+    normalize: bool
+    batch_size: int
+    seed: int
+    n_tasks: int
+
+
+def check_int(name: str, value: Any, low: int, limit: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, int | np.integer):
+        raise TypeError(f"{name} must be an integer; got {type(value).__name__}")
+    value = int(value)
+    if not low <= value < limit:
+        raise ValueError(f"{name} must be in [{low}, {limit}); got {value}")
+    return value
+
+
+def _check_variance(name: str, value: Any) -> float:
+    if value is None:
+        return 0.0
+    try:
+        number = float(value)
+    except (TypeError, ValueError) as err:
+        raise TypeError(f"{name} must be a float or None; got {type(value).__name__}") from err
+    if number == 0.0:
+        # 0 on the wire means "the selector's default": refuse it rather than mean something else.
+        raise ValueError(f"{name} = 0 cannot be sent (0 means the default); pass None or > 0")
+    return number
+
+
+def make_params(
+    *,
+    objective: str | Objective = "amf",
+    noise_var: float | None = None,
+    prior_var: float | None = None,
+    normalize: bool = True,
+    batch_size: int = 1,
+    seed: int = 0,
+    n_tasks: int,
+) -> RankParams:
+    """Check that the scalar parameters can be encoded and return them.
+
+    Ranges that the wire can express (a negative ``noise_var``, a ``batch_size`` above the
+    selector's limit) are left to the selector.
+
+    Raises
+    ------
+    TypeError, ValueError
+        Naming the parameter that cannot be encoded.
+    """
+    if isinstance(objective, Objective):
+        code = objective
+    elif isinstance(objective, str):
+        code = Objective.from_name(objective)  # type: ignore[assignment]
+    else:
+        raise TypeError(f"objective must be a str; got {type(objective).__name__}")
+    if not isinstance(normalize, bool | np.bool_):
+        raise TypeError(f"normalize must be a bool; got {type(normalize).__name__}")
+    return RankParams(
+        objective=Objective(code),
+        noise_var=_check_variance("noise_var", noise_var),
+        prior_var=_check_variance("prior_var", prior_var),
+        normalize=bool(normalize),
+        batch_size=check_int("batch_size", batch_size, 1, U32_LIMIT),
+        seed=check_int("seed", seed, 0, U64_LIMIT),
+        n_tasks=check_int("n_tasks", n_tasks, 0, U32_LIMIT),
+    )
+
+
+# ----------------------------------------------------------------------------------------------
+# Layout
+
+
+@dataclass(frozen=True)
+class Section:
+    """One array of the payload: its contract, shape and byte range."""
+
+    name: str
+    field: Field
+    dtype: DType
+    shape: tuple[int, ...]
+    offset: int
+    nbytes: int
+
+
+@dataclass(frozen=True)
+class Layout:
+    """The section table of a request payload."""
+
+    sections: tuple[Section, ...]
+    payload_bytes: int
+
+    @property
+    def n_words(self) -> int:
+        """Number of ``u64`` words to loan (at least 1)."""
+        return max(1, -(-self.payload_bytes // PAYLOAD_WORD_BYTES))
+
+    def __getitem__(self, name: str) -> Section:
+        """Return the section called ``name``."""
+        for section in self.sections:
+            if section.name == name:
+                return section
+        raise KeyError(name)
+
+    def __contains__(self, name: object) -> bool:
+        """Whether the payload holds a section called ``name``."""
+        return any(section.name == name for section in self.sections)
+
+
+def plan_layout(shapes: Mapping[str, tuple[int, ...]]) -> Layout:
+    """Lay out the present arrays in payload order, each at the next multiple of 64 bytes.
+
+    Parameters
+    ----------
+    shapes : mapping of str to tuple of int
+        The shape of each present array by field name.
+
+    Returns
+    -------
+    Layout
+        Offsets and byte lengths; ``payload_bytes`` is the end of the last section.
+    """
+    sections: list[Section] = []
+    end = 0
+    for spec in REQUEST_SECTIONS:
+        name = spec.field.wire_name
+        shape = shapes.get(name)
+        if shape is None:
+            continue
+        shape = tuple(int(n) for n in shape)
+        offset = align_up(end) if sections else 0
+        nbytes = math.prod(shape) * spec.dtype.itemsize
+        sections.append(Section(name, spec.field, spec.dtype, shape, offset, nbytes))
+        end = offset + nbytes
+    if len(sections) > MAX_SECTIONS:  # pragma: no cover - 9 arrays at most
+        raise ValueError("too many sections")
+    return Layout(tuple(sections), end)
+
+
+def write_header(
+    header: RequestHeader,
+    layout: Layout,
+    params: RankParams,
+    request_id: int,
+    kind: Kind = Kind.RANK,
+) -> None:
+    """Fill a (possibly uninitialised) request header in place."""
+    ctypes.memset(ctypes.addressof(header), 0, ctypes.sizeof(header))
+    header.magic = REQUEST_MAGIC
+    header.protocol_version = PROTOCOL_VERSION
+    header.request_id = request_id
+    header.kind = int(kind)
+    header.objective = int(params.objective)
+    header.noise_var = params.noise_var
+    header.prior_var = params.prior_var
+    header.seed = params.seed
+    header.temperature = 0.0
+    header.batch_size = params.batch_size
+    header.n_tasks = params.n_tasks
+    header.normalize = 1 if params.normalize else 0
+    header.max_proxies = 0
+    header.n_sections = len(layout.sections)
+    header.payload_bytes = layout.payload_bytes
+    for entry, section in zip(header.sections, layout.sections, strict=False):
+        entry.field = int(section.field)
+        entry.dtype = int(section.dtype)
+        entry.ndim = len(section.shape)
+        for i, extent in enumerate(section.shape):
+            entry.shape[i] = extent
+        entry.offset = section.offset
+        entry.nbytes = section.nbytes
+
+
+def byte_view(address: int, nbytes: int) -> np.ndarray:
+    """Return a writable ``uint8`` numpy view of ``nbytes`` bytes at ``address`` (no copy)."""
+    if nbytes == 0:
+        return np.empty(0, dtype=np.uint8)
+    buffer = (ctypes.c_uint8 * nbytes).from_address(address)
+    return np.frombuffer(buffer, dtype=np.uint8)
+
+
+def section_views(address: int, layout: Layout) -> dict[str, np.ndarray]:
+    """Return typed writable numpy views of every section of a payload at ``address``.
+
+    Also zeroes the padding between sections and after the last one (up to the word boundary),
+    so nothing uninitialised leaves the process.
+    """
+    views: dict[str, np.ndarray] = {}
+    end = 0
+    total = layout.n_words * PAYLOAD_WORD_BYTES
+    for section in layout.sections:
+        if section.offset > end:
+            byte_view(address + end, section.offset - end)[:] = 0
+        raw = byte_view(address + section.offset, section.nbytes)
+        views[section.name] = raw.view(section.dtype.numpy).reshape(section.shape)
+        end = section.offset + section.nbytes
+    if total > end:
+        byte_view(address + end, total - end)[:] = 0
+    return views
+
+
+def copy_arrays(views: Mapping[str, np.ndarray], arrays: Mapping[str, np.ndarray]) -> None:
+    """Convert each input array once, straight into its shared-memory view."""
+    for name, array in arrays.items():
+        dst = views[name]
+        if dst.shape != array.shape:  # pragma: no cover - the layout comes from these shapes
+            raise AssertionError(f"{name}: view {dst.shape} != input {array.shape}")
+        np.copyto(dst, array, casting="unsafe")
+
+
+# ----------------------------------------------------------------------------------------------
+# Responses
+
+
+def _message(header: ResponseHeader) -> str:
+    raw = bytes(header.message)
+    return raw.split(b"\0", 1)[0].decode("utf-8", errors="replace")
+
+
+def _name_of(table: type[ErrorCode] | type[Field], code: int) -> str:
+    try:
+        return table(code).wire_name
+    except ValueError:
+        return f"unknown({code})"
+
+
+def _check_envelope(header: ResponseHeader, request_id: int) -> None:
+    """Check magic, request id, status and version of a response header."""
+    if header.magic != RESPONSE_MAGIC:
+        raise ProtocolError(
+            f"response magic is {header.magic:#010x}, expected {RESPONSE_MAGIC:#010x}"
+        )
+    if header.request_id != request_id:
+        raise ProtocolError(
+            f"response answers request id {header.request_id:#x}, expected {request_id:#x}"
+        )
+    if header.status != ErrorCode.OK:
+        raise RequestRejected(
+            _name_of(ErrorCode, header.status),
+            _name_of(Field, header.error_field) if header.error_field else "",
+            _message(header),
+            request_id=request_id,
+        )
+    if header.protocol_version != PROTOCOL_VERSION:
+        raise ProtocolError(
+            f"selector speaks protocol version {header.protocol_version}, this client "
+            f"{PROTOCOL_VERSION}; install matching versions"
+        )
+
+
+def decode_ack(
+    header: ResponseHeader,
+    payload_address: int,
+    available_bytes: int | None,
+    *,
+    request_id: int,
+    round_trip: float,
+) -> float:
+    """Validate the empty success answering a ``ping``; return the round trip."""
+    _check_envelope(header, request_id)
+    return round_trip
+
+
+def decode_response(
+    header: ResponseHeader,
+    payload_address: int,
+    available_bytes: int | None,
+    *,
+    request_id: int,
+    round_trip: float,
+) -> Ranking:
+    """Validate a response header and payload and copy the result arrays out.
+
+    Parameters
+    ----------
+    header : ResponseHeader
+        The response's user header (in shared memory).
+    payload_address : int
+        Address of the response payload.
+    available_bytes : int or None
+        Bytes of the payload as iceoryx2 reports it, or ``None`` if unknown.
+    request_id : int
+        The id of the request this response must answer.
+    round_trip : float
+        Seconds from send to receipt, measured by the client.
+
+    Returns
+    -------
+    Ranking
+        The decoded answer; every array is a copy, so the response may be released.
+
+    Raises
+    ------
+    ProtocolError
+        If the response is malformed.
+    RequestRejected
+        If the selector refused the request.
+    """
+    _check_envelope(header, request_id)
+    payload_bytes = int(header.payload_bytes)
+    if available_bytes is not None and payload_bytes > available_bytes:
+        raise ProtocolError(
+            f"response claims {payload_bytes} payload bytes but carries {available_bytes}"
+        )
+    if header.n_sections > MAX_SECTIONS:
+        raise ProtocolError(f"response has {header.n_sections} sections (max {MAX_SECTIONS})")
+
+    arrays: dict[Field, np.ndarray] = {}
+    for i in range(header.n_sections):
+        entry = header.sections[i]
+        try:
+            field = Field(entry.field)
+            dtype = DType(entry.dtype)
+        except ValueError as err:
+            raise ProtocolError(f"response section {i}: {err}") from err
+        if field in arrays:
+            raise ProtocolError(f"response section {field.wire_name} appears twice")
+        if entry.ndim > MAX_NDIM:
+            raise ProtocolError(f"response section {field.wire_name} has ndim {entry.ndim}")
+        shape = tuple(int(entry.shape[k]) for k in range(entry.ndim))
+        nbytes = math.prod(shape) * dtype.itemsize
+        offset = int(entry.offset)
+        if nbytes != entry.nbytes or offset + nbytes > payload_bytes or offset % dtype.itemsize:
+            raise ProtocolError(
+                f"response section {field.wire_name}: offset {offset}, {entry.nbytes} bytes, "
+                f"shape {shape} do not fit a {payload_bytes}-byte payload"
+            )
+        raw = byte_view(payload_address + offset, nbytes)
+        arrays[field] = raw.view(dtype.numpy).reshape(shape).copy()
+
+    def take(field: Field, dtype: DType) -> np.ndarray:
+        array = arrays.get(field)
+        if array is None:
+            raise ProtocolError(f"response lacks section {field.wire_name}")
+        if array.dtype != dtype.numpy or array.ndim != 1:
+            raise ProtocolError(
+                f"response section {field.wire_name} is not a 1-D {dtype.wire_name}"
+            )
+        return array.astype(dtype.numpy.newbyteorder("="), copy=False)
+
+    tasks = take(Field.RANKING_TASK, DType.U32)
+    scores = take(Field.RANKING_SCORE, DType.F64)
+    picks = take(Field.PICKS, DType.U32)
+    if tasks.shape != scores.shape:
+        raise ProtocolError(f"ranking has {tasks.size} tasks but {scores.size} scores")
+    variance = take(Field.DIAG_MEAN_VARIANCE, DType.F64)
+    ess = take(Field.DIAG_EFFECTIVE_SAMPLE_SIZE, DType.F64)
+    counts = take(Field.DIAG_TARGET_COUNT, DType.U32)
+    if not variance.shape == ess.shape == counts.shape:
+        raise ProtocolError("diagnostic sections differ in length")
+    try:
+        mode = Mode(header.mode).wire_name
+    except ValueError:
+        mode = f"unknown({header.mode})"
+    return Ranking(
+        tasks=tasks,
+        scores=scores,
+        picks=picks,
+        diagnostics=TaskDiagnostics(
+            mean_posterior_variance=variance, effective_sample_size=ess, n_targets=counts
+        ),
+        mode=mode,
+        timings={
+            "decode": float(header.decode_seconds),
+            "compute": float(header.compute_seconds),
+            "encode": float(header.encode_seconds),
+            "round_trip": float(round_trip),
+        },
+        request_id=int(request_id),
+    )
+
+
+def spec(name: str) -> SectionSpec:
+    """Return the wire contract (dtype, dimensions) of request array ``name``."""
+    return _SPECS[name]

@@ -1,0 +1,727 @@
+"""The client of a running ``amf-selector serve --instance NAME`` over iceoryx2 shared memory."""
+
+from __future__ import annotations
+
+import ctypes
+import os
+import threading
+import time
+from types import TracebackType
+from typing import Any
+
+import iceoryx2 as iox2
+import numpy as np
+
+from . import _encoding as enc
+from .errors import SelectorError, SelectorNotRunning, SelectorTimeout
+from .result import Ranking
+from .wire import (
+    DEFAULT_INSTANCE,
+    PAYLOAD_WORD_BYTES,
+    Kind,
+    Objective,
+    RequestHeader,
+    ResponseHeader,
+    service_names,
+    validate_instance_name,
+)
+
+__all__ = ["Client", "RequestLoan"]
+
+_PAYLOAD = iox2.Slice[ctypes.c_uint64]
+# Open errors that mean "not there (yet)": retried until connect_timeout.
+_RETRYABLE_OPEN = ("DoesNotExist", "IsBeingCreated", "HangsInCreation", "IsMarkedForDestruction")
+# Longest single sleep in the listener; bounds the damage of a lost notification.
+_WAIT_SLICE = 0.25
+_SHM_DIR = "/dev/shm"
+
+
+def _error_name(err: BaseException) -> str:
+    return str(err) or type(err).__name__
+
+
+class Client:
+    """A connection to one selector instance.
+
+    The client opens the three iceoryx2 services the selector created for ``instance``
+    (``amf-selector/NAME/rank`` and its ``request-ready`` / ``response-ready`` events) and sends
+    requests whose arrays live in shared memory: the selector reads them in place.
+
+    Parameters
+    ----------
+    instance : str, optional
+        Selector instance name, ``[A-Za-z0-9_-]{1,64}`` (default ``"default"``).
+    timeout : float, optional
+        Seconds to wait for each answer before raising :class:`SelectorTimeout`.
+    connect_timeout : float, optional
+        Seconds to keep retrying to open the selector's services before raising
+        :class:`SelectorNotRunning`.
+    max_request_bytes : int, optional
+        Expected largest request payload in bytes (default 64 MiB). It sizes the client's
+        shared-memory segment up front; larger requests still work (the segment grows, which
+        costs a few milliseconds once).
+
+    Raises
+    ------
+    SelectorNotRunning
+        If no selector serves ``instance`` within ``connect_timeout``.
+    SelectorError
+        If the services exist but are incompatible (e.g. a different protocol version).
+
+    Notes
+    -----
+    One client serves one thread at a time (calls are serialised by a lock); create one client
+    per process. iceoryx2 state lives in ``/tmp/iceoryx2`` and ``/dev/shm``: client and selector
+    must share both. The client sets the iceoryx2 log level to ``Error`` unless ``IOX2_LOG_LEVEL``
+    says otherwise, and leaves signal handling to Python.
+
+    Examples
+    --------
+    >>> with Client("default") as client:  # doctest: +SKIP
+    ...     ranking = client.rank(targets=t, candidates=c, candidate_block=cb, block_task=bt)
+    ...     print(ranking.summary())
+    """
+
+    def __init__(
+        self,
+        instance: str = DEFAULT_INSTANCE,
+        *,
+        timeout: float = 30.0,
+        connect_timeout: float = 5.0,
+        max_request_bytes: int = 64 << 20,
+    ) -> None:
+        self.instance = validate_instance_name(instance)
+        self.timeout = float(timeout)
+        self.connect_timeout = float(connect_timeout)
+        if max_request_bytes < PAYLOAD_WORD_BYTES:
+            raise ValueError(f"max_request_bytes must be >= 8; got {max_request_bytes}")
+        self.max_request_bytes = int(max_request_bytes)
+        self._names = service_names(instance)
+        self._lock = threading.RLock()
+        self._counter = 0
+        self._closed = False
+        self._loans: set[RequestLoan] = set()
+
+        iox2.set_log_level_from_env_or(iox2.LogLevel.Error)
+        self._node = (
+            iox2.NodeBuilder.new()
+            .signal_handling_mode(iox2.SignalHandlingMode.Disabled)
+            .create(iox2.ServiceType.Ipc)
+        )
+        rank, request_ready, response_ready = self._open_services()
+        self._service = rank
+        self._client = (
+            rank.client_builder()
+            .initial_max_slice_len(max(1, -(-self.max_request_bytes // PAYLOAD_WORD_BYTES)))
+            .allocation_strategy(iox2.AllocationStrategy.PowerOfTwo)
+            .create()
+        )
+        self._request_ready = request_ready
+        self._response_ready = response_ready
+        self._notifier = request_ready.notifier_builder().create()
+        self._listener = response_ready.listener_builder().create()
+
+    # ------------------------------------------------------------------------------------------
+    # Connection
+
+    def _open_once(self) -> tuple[Any, Any, Any]:
+        rank = (
+            self._node.service_builder(iox2.ServiceName.new(self._names.rank))
+            .request_response(_PAYLOAD, _PAYLOAD)
+            .request_header(RequestHeader)
+            .response_header(ResponseHeader)
+            .open()
+        )
+        request_ready = (
+            self._node.service_builder(iox2.ServiceName.new(self._names.request_ready))
+            .event()
+            .open()
+        )
+        response_ready = (
+            self._node.service_builder(iox2.ServiceName.new(self._names.response_ready))
+            .event()
+            .open()
+        )
+        return rank, request_ready, response_ready
+
+    def _open_services(self) -> tuple[Any, Any, Any]:
+        start = time.monotonic()
+        deadline = start + self.connect_timeout
+        delay = 0.01
+        last = ""
+        while True:
+            try:
+                services = self._open_once()
+                if services[0].dynamic_config.number_of_servers > 0:
+                    return services
+                last = "the service exists but no selector serves it"
+            except (iox2.RequestResponseOpenError, iox2.EventOpenError) as err:
+                last = _error_name(err)
+                if last not in _RETRYABLE_OPEN:
+                    raise SelectorError(
+                        f"cannot open the services of selector instance {self.instance!r}: "
+                        f"{type(err).__name__}({last}); client and selector probably speak "
+                        "different protocol or iceoryx2 versions (both must be 0.10.0)"
+                    ) from err
+            now = time.monotonic()
+            if now >= deadline:
+                raise SelectorNotRunning(self.instance, now - start, last)
+            time.sleep(min(delay, max(0.0, deadline - now)))
+            delay = min(delay * 2, 0.2)
+
+    def close(self) -> None:
+        """Release every port and the node; the client cannot be used afterwards."""
+        with self._lock:
+            if self._closed:
+                return
+            for loan in list(self._loans):
+                loan.release()
+            self._closed = True
+            for name in ("_listener", "_notifier", "_client"):
+                port = getattr(self, name, None)
+                if port is not None:
+                    port.delete()
+            self._service = self._request_ready = self._response_ready = None
+            self._node = None
+
+    def __enter__(self) -> Client:
+        """Return the client itself."""
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        """Close the client."""
+        self.close()
+
+    def __repr__(self) -> str:
+        """Instance name and state."""
+        state = "closed" if self._closed else "open"
+        return f"Client(instance={self.instance!r}, {state})"
+
+    def _check_open(self) -> None:
+        if self._closed:
+            raise RuntimeError(f"the client of instance {self.instance!r} is closed")
+
+    def _next_request_id(self) -> int:
+        self._counter = (self._counter + 1) & 0xFFFF_FFFF
+        return ((os.getpid() & 0xFFFF_FFFF) << 32) | self._counter
+
+    # ------------------------------------------------------------------------------------------
+    # Requests
+
+    def _loan(self, layout: enc.Layout) -> Any:
+        payload_bytes = layout.payload_bytes
+        if payload_bytes > 1 << 20:
+            _check_shm_space(payload_bytes)
+        try:
+            return self._client.loan_slice_uninit(layout.n_words)
+        except iox2.LoanError as err:
+            raise SelectorError(
+                f"cannot loan {payload_bytes} bytes of shared memory ({_error_name(err)}); check "
+                f"free space in {_SHM_DIR} or lower the request size"
+            ) from err
+
+    def _send(
+        self,
+        uninit: Any,
+        layout: enc.Layout,
+        params: enc.RankParams,
+        kind: Kind = Kind.RANK,
+    ) -> Any:
+        """Write the header, send, wake the selector and wait for the matching answer."""
+        request_id = self._next_request_id()
+        enc.write_header(uninit.user_header().contents, layout, params, request_id, kind)
+        request = uninit.assume_init()
+        start = time.perf_counter()
+        try:
+            pending = request.send()
+        except iox2.RequestSendError as err:
+            raise SelectorError(
+                f"cannot send request id {request_id:#x} to selector {self.instance!r}: "
+                f"{_error_name(err)}"
+            ) from err
+        try:
+            self._notifier.notify()
+            deadline = time.monotonic() + self.timeout
+            while True:
+                response = pending.receive()
+                if response is not None:
+                    break
+                if not pending.is_connected:
+                    # The selector dropped the request (it stopped); a last answer may be queued.
+                    response = pending.receive()
+                    if response is not None:
+                        break
+                    raise SelectorNotRunning(
+                        self.instance,
+                        time.perf_counter() - start,
+                        f"the selector went away while request id {request_id:#x} was pending",
+                    )
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    raise SelectorTimeout(request_id, self.timeout)
+                try:
+                    self._listener.timed_wait(
+                        iox2.Duration.from_secs_f64(min(remaining, _WAIT_SLICE))
+                    )
+                except iox2.ListenerWaitError:
+                    # Interrupted by a signal: Python runs its handlers (KeyboardInterrupt)
+                    # at the next bytecode; otherwise keep waiting.
+                    continue
+            round_trip = time.perf_counter() - start
+            try:
+                header = response.user_header().contents
+                available = int(response.header.number_of_elements) * PAYLOAD_WORD_BYTES
+                decode = enc.decode_response if kind is Kind.RANK else enc.decode_ack
+                return decode(
+                    header,
+                    response.payload_ptr,
+                    available,
+                    request_id=request_id,
+                    round_trip=round_trip,
+                )
+            finally:
+                response.delete()
+        finally:
+            pending.delete()
+
+    def ping(self, payload_bytes: int = 0, *, fill_from: np.ndarray | None = None) -> float:
+        """Send a health-check request and return its round trip in seconds.
+
+        The selector checks the envelope and the section table, does no math and answers with
+        an empty success.
+
+        Parameters
+        ----------
+        payload_bytes : int, optional
+            Size of a dummy payload to carry (a float32 section nobody reads), to measure the
+            transport at a given request size.
+        fill_from : numpy.ndarray, optional
+            Bytes (any dtype, at least ``payload_bytes`` of them) copied into the loaned payload
+            before sending: the cost a producer pays that holds its data elsewhere. Without it
+            the payload is only zeroed padding plus whatever the loan held.
+
+        Returns
+        -------
+        float
+            Seconds from the loan of shared memory to receipt of the answer.
+        """
+        payload_bytes = enc.check_int("payload_bytes", payload_bytes, 0, 1 << 62)
+        shapes = {"targets": (-(-payload_bytes // 4), 1)} if payload_bytes else {}
+        layout = enc.plan_layout(shapes)
+        params = enc.make_params(n_tasks=0)
+        with self._lock:
+            self._check_open()
+            start = time.perf_counter()
+            uninit = self._loan(layout)
+            try:
+                views = enc.section_views(uninit.payload_ptr, layout)
+                if fill_from is not None and payload_bytes:
+                    source = np.ascontiguousarray(fill_from).reshape(-1).view(np.uint8)
+                    if source.size < payload_bytes:
+                        raise ValueError(
+                            f"fill_from: need at least {payload_bytes} bytes, got {source.size}"
+                        )
+                    target = views["targets"].reshape(-1).view(np.uint8)[:payload_bytes]
+                    np.copyto(target, source[:payload_bytes])
+            except BaseException:
+                uninit.delete()
+                raise
+            self._send(uninit, layout, params, Kind.PING)
+            return time.perf_counter() - start
+
+    def rank(
+        self,
+        *,
+        targets: Any,
+        candidates: Any,
+        candidate_block: Any,
+        block_task: Any,
+        conditioning: Any = None,
+        target_weights: Any = None,
+        target_tasks: Any = None,
+        block_weight: Any = None,
+        task_counts: Any = None,
+        objective: str | Objective = "amf",
+        noise_var: float | None = None,
+        prior_var: float | None = None,
+        normalize: bool = True,
+        batch_size: int = 1,
+        seed: int = 0,
+        n_tasks: int | None = None,
+    ) -> Ranking:
+        """Rank tasks by how much a demonstration of each would help (DESIGN.md section 3).
+
+        Arrays may be numpy arrays or anything :func:`numpy.asarray` reads without help (CPU
+        torch tensors, JAX arrays), of any real dtype and memory order: each is converted once,
+        straight into shared memory. For producers that can write in place, see :meth:`loan`.
+
+        Parameters
+        ----------
+        targets : array_like, shape (N, d)
+            Target-occupancy rows: embeddings of states paired with target tasks.
+        candidates : array_like, shape (R, d)
+            Rows of all candidate proxy blocks, stacked, each block contiguous.
+        candidate_block : array_like of int, shape (R,)
+            Block index of each candidate row (non-decreasing, ``0 .. K-1``).
+        block_task : array_like of int, shape (K,)
+            Task of each block (``0 .. n_tasks-1``).
+        conditioning : array_like, shape (n_D, d), optional
+            Embeddings of states already demonstrated.
+        target_weights : array_like, shape (N,), optional
+            Non-negative target weights (default uniform; normalised to sum 1).
+        target_tasks : array_like of int, shape (N,), optional
+            Task of each target row, for per-task diagnostics.
+        block_weight : array_like, shape (K,), optional
+            Weight of each block within its task (default 1).
+        task_counts : array_like of int, shape (T,), optional
+            Demonstrations per task so far (used by ``rebalance``).
+        objective : {"amf", "vtl", "uncertainty", "uniform", "rebalance"}, optional
+            What to optimise (default ``"amf"``).
+        noise_var, prior_var : float, optional
+            Demonstration noise rho^2 and prior variance sigma_p^2; ``None`` selects the
+            selector's configured defaults (0.1 and 1 unless configured otherwise).
+        normalize : bool, optional
+            Divide the kernel by the mean squared norm of the target rows (default True).
+        batch_size : int, optional
+            Number of greedy picks B (default 1).
+        seed : int, optional
+            Seed of the ``uniform`` objective.
+        n_tasks : int, optional
+            Number of tasks T; default ``len(task_counts)`` if given, else 1 + the largest
+            task id in ``block_task`` and ``target_tasks``.
+
+        Returns
+        -------
+        Ranking
+            Ranked tasks with scores, the picks, diagnostics and timings.
+
+        Raises
+        ------
+        ValueError, TypeError
+            If an argument cannot be encoded (wrong number of dimensions, non-integer ids,
+            ids outside ``[0, 2**32)``, unknown objective); the message names the argument.
+        RequestRejected
+            If the selector refused the request (NaN, inconsistent lengths, ids out of range,
+            negative weights, limits); ``field`` names the offending array or parameter.
+        SelectorTimeout
+            If no answer came within ``timeout``.
+        SelectorNotRunning
+            If the selector went away while the request was pending (create a new client once
+            it runs again).
+        ProtocolError
+            If the answer was malformed.
+        """
+        arrays = enc.prepare_arrays(
+            {
+                "conditioning": conditioning,
+                "targets": targets,
+                "target_weights": target_weights,
+                "target_tasks": target_tasks,
+                "candidates": candidates,
+                "candidate_block": candidate_block,
+                "block_task": block_task,
+                "block_weight": block_weight,
+                "task_counts": task_counts,
+            }
+        )
+        params = enc.make_params(
+            objective=objective,
+            noise_var=noise_var,
+            prior_var=prior_var,
+            normalize=normalize,
+            batch_size=batch_size,
+            seed=seed,
+            n_tasks=enc.default_n_tasks(arrays) if n_tasks is None else n_tasks,
+        )
+        layout = enc.plan_layout({name: array.shape for name, array in arrays.items()})
+        with self._lock:
+            self._check_open()
+            uninit = self._loan(layout)
+            try:
+                views = enc.section_views(uninit.payload_ptr, layout)
+                enc.copy_arrays(views, arrays)
+            except BaseException:
+                uninit.delete()
+                raise
+            ranking: Ranking = self._send(uninit, layout, params)
+            return ranking
+
+    def loan(
+        self,
+        *,
+        n_targets: int,
+        n_candidates: int,
+        dim: int,
+        n_blocks: int,
+        n_tasks: int,
+        n_conditioning: int = 0,
+        target_weights: bool = False,
+        target_tasks: bool = False,
+        block_weight: bool = False,
+        task_counts: bool = False,
+    ) -> RequestLoan:
+        """Loan shared memory for a request and expose its arrays as writable numpy views.
+
+        The zero-copy path: a producer writes its arrays directly into the selector's input
+        (``np.copyto(req.targets, x)``, ``torch.from_numpy(req.targets).copy_(gpu_tensor)``,
+        ``jax.device_get`` into a view), then calls :meth:`RequestLoan.send`.
+
+        Parameters
+        ----------
+        n_targets : int
+            Number of target rows N.
+        n_candidates : int
+            Number of candidate rows R.
+        dim : int
+            Embedding dimension d.
+        n_blocks : int
+            Number of candidate blocks K.
+        n_tasks : int
+            Number of tasks T (the default ``n_tasks`` of :meth:`RequestLoan.send`).
+        n_conditioning : int, optional
+            Number of conditioning rows n_D (0: none).
+        target_weights, target_tasks, block_weight, task_counts : bool, optional
+            Whether the request carries these optional arrays.
+
+        Returns
+        -------
+        RequestLoan
+            A context manager; the loan is released on :meth:`RequestLoan.send`, on
+            :meth:`RequestLoan.release` or when the ``with`` block ends.
+
+        Examples
+        --------
+        >>> with client.loan(n_targets=N, n_candidates=R, dim=d, n_blocks=K,
+        ...                  n_tasks=T) as req:  # doctest: +SKIP
+        ...     np.copyto(req.targets, targets)
+        ...     np.copyto(req.candidates, candidates)
+        ...     req.candidate_block[:] = candidate_block
+        ...     req.block_task[:] = block_task
+        ...     ranking = req.send(objective="amf", batch_size=4)
+        """
+        sizes = {
+            "n_targets": n_targets,
+            "n_candidates": n_candidates,
+            "dim": dim,
+            "n_blocks": n_blocks,
+            "n_tasks": n_tasks,
+            "n_conditioning": n_conditioning,
+        }
+        for name, value in sizes.items():
+            enc.check_int(name, value, 0, enc.U32_LIMIT)
+        n, r, d, k, t = n_targets, n_candidates, dim, n_blocks, n_tasks
+        shapes: dict[str, tuple[int, ...]] = {
+            "targets": (n, d),
+            "candidates": (r, d),
+            "candidate_block": (r,),
+            "block_task": (k,),
+        }
+        if n_conditioning:
+            shapes["conditioning"] = (n_conditioning, d)
+        if target_weights:
+            shapes["target_weights"] = (n,)
+        if target_tasks:
+            shapes["target_tasks"] = (n,)
+        if block_weight:
+            shapes["block_weight"] = (k,)
+        if task_counts:
+            shapes["task_counts"] = (t,)
+        layout = enc.plan_layout(shapes)
+        with self._lock:
+            self._check_open()
+            uninit = self._loan(layout)
+            loan = RequestLoan(self, uninit, layout, n_tasks=n_tasks, dim=dim)
+            self._loans.add(loan)
+            return loan
+
+
+class RequestLoan:
+    """A request whose arrays are being written in place in shared memory.
+
+    Obtained from :meth:`Client.loan`. Each array is a writable numpy view of the loaned
+    segment (``targets``, ``candidates``, ``candidate_block``, ``block_task`` and the optional
+    ones asked for). :meth:`send` sends the request and waits for the answer.
+
+    Warnings
+    --------
+    The views are only valid while the loan is held. Do not keep them: after :meth:`send`,
+    :meth:`release` or the end of the ``with`` block the memory belongs to iceoryx2 again, every
+    accessor raises ``RuntimeError`` and the views handed out are made read-only as a guard
+    (numpy cannot revoke them entirely; reading one afterwards gives undefined contents).
+    """
+
+    def __init__(
+        self, client: Client, uninit: Any, layout: enc.Layout, *, n_tasks: int, dim: int
+    ) -> None:
+        self._client = client
+        self._uninit: Any = uninit
+        self._layout = layout
+        self._n_tasks = n_tasks
+        self._dim = dim
+        self._released = False
+        try:
+            self._views = enc.section_views(uninit.payload_ptr, layout)
+        except BaseException:
+            uninit.delete()
+            raise
+
+    def _view(self, name: str) -> np.ndarray:
+        if self._released:
+            raise RuntimeError(
+                f"cannot access {name}: the loan was released (after send(), release() or the "
+                "end of the with block); views of a loan must not be kept"
+            )
+        view = self._views.get(name)
+        if view is None:
+            if name == "conditioning":
+                return np.empty((0, self._dim), dtype=np.float32)
+            raise ValueError(f"this loan carries no {name}: pass {name}=True to Client.loan()")
+        return view
+
+    @property
+    def conditioning(self) -> np.ndarray:
+        """float32 view, shape (n_D, d) (empty when ``n_conditioning`` is 0)."""
+        return self._view("conditioning")
+
+    @property
+    def targets(self) -> np.ndarray:
+        """float32 view, shape (N, d)."""
+        return self._view("targets")
+
+    @property
+    def target_weights(self) -> np.ndarray:
+        """float32 view, shape (N,) (only with ``target_weights=True``)."""
+        return self._view("target_weights")
+
+    @property
+    def target_tasks(self) -> np.ndarray:
+        """uint32 view, shape (N,) (only with ``target_tasks=True``)."""
+        return self._view("target_tasks")
+
+    @property
+    def candidates(self) -> np.ndarray:
+        """float32 view, shape (R, d)."""
+        return self._view("candidates")
+
+    @property
+    def candidate_block(self) -> np.ndarray:
+        """uint32 view, shape (R,)."""
+        return self._view("candidate_block")
+
+    @property
+    def block_task(self) -> np.ndarray:
+        """uint32 view, shape (K,)."""
+        return self._view("block_task")
+
+    @property
+    def block_weight(self) -> np.ndarray:
+        """float32 view, shape (K,) (only with ``block_weight=True``)."""
+        return self._view("block_weight")
+
+    @property
+    def task_counts(self) -> np.ndarray:
+        """uint32 view, shape (T,) (only with ``task_counts=True``)."""
+        return self._view("task_counts")
+
+    @property
+    def released(self) -> bool:
+        """Whether the loan was sent or released."""
+        return self._released
+
+    @property
+    def payload_bytes(self) -> int:
+        """Bytes of the loaned payload that the request uses."""
+        return self._layout.payload_bytes
+
+    def _finish(self) -> Any:
+        """Mark the loan released, guard the views and hand back the iceoryx2 request."""
+        self._released = True
+        for view in self._views.values():
+            view.flags.writeable = False
+        self._client._loans.discard(self)
+        uninit, self._uninit = self._uninit, None
+        return uninit
+
+    def send(
+        self,
+        *,
+        objective: str | Objective = "amf",
+        noise_var: float | None = None,
+        prior_var: float | None = None,
+        normalize: bool = True,
+        batch_size: int = 1,
+        seed: int = 0,
+        n_tasks: int | None = None,
+    ) -> Ranking:
+        """Send the request and wait for the answer; the loan is released either way.
+
+        Parameters are those of :meth:`Client.rank`; ``n_tasks`` defaults to the loan's.
+
+        Returns
+        -------
+        Ranking
+            The selector's answer.
+        """
+        if self._released:
+            raise RuntimeError("cannot send: the loan was released (a loan is sent once)")
+        params = enc.make_params(
+            objective=objective,
+            noise_var=noise_var,
+            prior_var=prior_var,
+            normalize=normalize,
+            batch_size=batch_size,
+            seed=seed,
+            n_tasks=self._n_tasks if n_tasks is None else n_tasks,
+        )
+        client = self._client
+        with client._lock:
+            client._check_open()
+            uninit = self._finish()
+            ranking: Ranking = client._send(uninit, self._layout, params)
+            return ranking
+
+    def release(self) -> None:
+        """Give the loaned memory back without sending (idempotent)."""
+        if self._released:
+            return
+        uninit = self._finish()
+        uninit.delete()
+
+    def __enter__(self) -> RequestLoan:
+        """Return the loan itself."""
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        """Release the loan if it was not sent."""
+        self.release()
+
+    def __repr__(self) -> str:
+        """Shapes of the loaned arrays and state."""
+        state = "released" if self._released else "held"
+        shapes = ", ".join(f"{s.name}={s.shape}" for s in self._layout.sections)
+        return f"RequestLoan({shapes}, {state})"
+
+
+def _check_shm_space(nbytes: int) -> None:
+    """Fail early (instead of SIGBUS on write) when /dev/shm cannot hold the request."""
+    try:
+        stat = os.statvfs(_SHM_DIR)
+    except OSError:
+        return
+    free = stat.f_bavail * stat.f_frsize
+    if free < nbytes:
+        raise SelectorError(
+            f"{_SHM_DIR} has {free >> 20} MiB free but the request needs {nbytes >> 20} MiB; "
+            "enlarge it (e.g. `docker run --shm-size=2g`, or `mount -o remount,size=2G "
+            f"{_SHM_DIR}`) or send smaller requests"
+        )

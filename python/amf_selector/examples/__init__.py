@@ -1,0 +1,1 @@
+"""Runnable examples: ``python -m amf_selector.examples.synthetic --instance NAME``."""

@@ -1,0 +1,227 @@
+"""What the selector answers: a ranking of tasks, the batch to request and diagnostics."""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass, field
+from os import PathLike
+from typing import Any
+
+import numpy as np
+
+__all__ = ["Ranking", "TaskDiagnostics", "load_ranking"]
+
+
+@dataclass(frozen=True, eq=False)
+class TaskDiagnostics:
+    """Per-task diagnostics, one entry per task id ``0 .. n_tasks-1``.
+
+    Attributes
+    ----------
+    mean_posterior_variance : numpy.ndarray of float64, shape (T,)
+        Mean posterior variance (before any pick) of the task's target rows; NaN if the task has
+        none or the request carried no ``target_tasks``.
+    effective_sample_size : numpy.ndarray of float64, shape (T,)
+        Effective sample size of the task's importance weights; NaN for generic requests.
+    n_targets : numpy.ndarray of uint32, shape (T,)
+        Number of target rows of the task (0 without ``target_tasks``).
+    """
+
+    mean_posterior_variance: np.ndarray
+    effective_sample_size: np.ndarray
+    n_targets: np.ndarray
+
+    def __len__(self) -> int:
+        """Return the number of tasks described."""
+        return int(self.n_targets.shape[0])
+
+
+@dataclass(frozen=True, eq=False)
+class Ranking:
+    """The selector's answer to a ``rank`` request.
+
+    Attributes
+    ----------
+    tasks : numpy.ndarray of uint32, shape (n_ranked,)
+        Ranked task ids, best first (score descending, ties to the smaller id). Tasks without a
+        candidate block are not ranked.
+    scores : numpy.ndarray of float64, shape (n_ranked,)
+        Score of each ranked task at the first greedy step (nats for ``amf``).
+    picks : numpy.ndarray of uint32, shape (batch_size,)
+        The batch of tasks to request, in pick order; a task may appear more than once.
+    diagnostics : TaskDiagnostics
+        Per-task diagnostics.
+    mode : str
+        How the scores were computed (``"exact"``).
+    timings : dict of str to float
+        Seconds: ``decode``, ``compute``, ``encode`` (measured by the selector) and
+        ``round_trip`` (send to receipt, measured by the client).
+    request_id : int
+        The id the client gave the request.
+    """
+
+    tasks: np.ndarray
+    scores: np.ndarray
+    picks: np.ndarray
+    diagnostics: TaskDiagnostics
+    mode: str = "exact"
+    timings: dict[str, float] = field(default_factory=dict)
+    request_id: int = 0
+
+    @property
+    def ranking(self) -> list[tuple[int, float]]:
+        """The ranking as ``[(task, score), ...]``, best first."""
+        return [(int(t), float(s)) for t, s in zip(self.tasks, self.scores, strict=True)]
+
+    @property
+    def best(self) -> int:
+        """The best-ranked task.
+
+        Raises
+        ------
+        ValueError
+            If no task was ranked.
+        """
+        if self.tasks.size == 0:
+            raise ValueError("no task was ranked")
+        return int(self.tasks[0])
+
+    def summary(self, max_rows: int | None = 20) -> str:
+        """Return a text table of the ranking, the picks and the timings.
+
+        Parameters
+        ----------
+        max_rows : int or None, optional
+            Show at most this many ranked tasks (``None``: all).
+
+        Returns
+        -------
+        str
+            A multi-line table.
+        """
+        pick_counts: dict[int, int] = {}
+        for task in self.picks.tolist():
+            pick_counts[task] = pick_counts.get(task, 0) + 1
+        diag = self.diagnostics
+        lines = [
+            f"{'rank':>4}  {'task':>6}  {'score':>12}  {'picked':>6}  "
+            f"{'mean var':>10}  {'targets':>7}"
+        ]
+        shown = self.ranking if max_rows is None else self.ranking[:max_rows]
+        for position, (task, score) in enumerate(shown, start=1):
+            has_diag = task < len(diag)
+            variance = float(diag.mean_posterior_variance[task]) if has_diag else math.nan
+            n_targets = int(diag.n_targets[task]) if has_diag else 0
+            lines.append(
+                f"{position:>4}  {task:>6}  {score:>12.6g}  {pick_counts.get(task, 0):>6}  "
+                f"{variance:>10.4g}  {n_targets:>7}"
+            )
+        hidden = self.tasks.size - len(shown)
+        if hidden > 0:
+            lines.append(f"... {hidden} more tasks")
+        lines.append(f"picks: {self.picks.tolist()}")
+        if self.timings:
+            parts = ", ".join(f"{k} {v * 1e3:.3f} ms" for k, v in self.timings.items())
+            lines.append(f"timings: {parts} (mode {self.mode})")
+        return "\n".join(lines)
+
+    def __repr__(self) -> str:
+        """Short description: best tasks, picks and round-trip time."""
+        head = ", ".join(f"{t}: {s:.4g}" for t, s in self.ranking[:5])
+        more = ", ..." if self.tasks.size > 5 else ""
+        round_trip = self.timings.get("round_trip")
+        rt = f", round_trip={round_trip * 1e3:.3f} ms" if round_trip is not None else ""
+        return (
+            f"Ranking(best={self.best if self.tasks.size else None}, ranking=[{head}{more}], "
+            f"picks={self.picks.tolist()}, mode={self.mode!r}{rt})"
+        )
+
+    def __str__(self) -> str:
+        """Return the :meth:`summary` table."""
+        return self.summary()
+
+    def to_dict(self) -> dict[str, Any]:
+        """Return the answer in the JSON shape of the offline mode (``amf-selector rank``)."""
+        diag = self.diagnostics
+        return {
+            "ranking": [{"task": t, "score": s} for t, s in self.ranking],
+            "picks": self.picks.tolist(),
+            "diagnostics": [
+                {
+                    "task": task,
+                    "mean_posterior_variance": _json_float(diag.mean_posterior_variance[task]),
+                    "effective_sample_size": _json_float(diag.effective_sample_size[task]),
+                    "n_targets": int(diag.n_targets[task]),
+                }
+                for task in range(len(diag))
+            ],
+            "mode": self.mode,
+            "timings": dict(self.timings),
+            "request_id": self.request_id,
+        }
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> Ranking:
+        """Build a ranking from the JSON written by ``amf-selector rank --output``.
+
+        Timings given in microseconds (``decode_us``, ...) are converted to seconds;
+        ``null`` diagnostics become NaN.
+        """
+        ranking = data.get("ranking", [])
+        diagnostics = sorted(data.get("diagnostics", []), key=lambda d: int(d["task"]))
+
+        def floats(key: str) -> np.ndarray:
+            return np.array([_from_json_float(d.get(key)) for d in diagnostics], dtype=np.float64)
+
+        timings: dict[str, float] = {}
+        for key, value in (data.get("timings") or {}).items():
+            if value is None:
+                continue
+            if key.endswith("_us"):
+                timings[key[: -len("_us")]] = float(value) * 1e-6
+            elif key.endswith("_seconds"):
+                timings[key[: -len("_seconds")]] = float(value)
+            else:
+                timings[key] = float(value)
+        return cls(
+            tasks=np.array([int(r["task"]) for r in ranking], dtype=np.uint32),
+            scores=np.array([_from_json_float(r["score"]) for r in ranking], dtype=np.float64),
+            picks=np.array(data.get("picks", []), dtype=np.uint32),
+            diagnostics=TaskDiagnostics(
+                mean_posterior_variance=floats("mean_posterior_variance"),
+                effective_sample_size=floats("effective_sample_size"),
+                n_targets=np.array(
+                    [int(d.get("n_targets", 0)) for d in diagnostics], dtype=np.uint32
+                ),
+            ),
+            mode=str(data.get("mode", "exact")),
+            timings=timings,
+            request_id=int(data.get("request_id", 0)),
+        )
+
+
+def _json_float(value: Any) -> float | None:
+    number = float(value)
+    return number if math.isfinite(number) else None
+
+
+def _from_json_float(value: Any) -> float:
+    return math.nan if value is None else float(value)
+
+
+def load_ranking(path: str | PathLike[str]) -> Ranking:
+    """Read the JSON written by ``amf-selector rank --input request.npz --output ranking.json``.
+
+    Parameters
+    ----------
+    path : str or path-like
+        The JSON file.
+
+    Returns
+    -------
+    Ranking
+        The answer, with timings in seconds.
+    """
+    with open(path, encoding="utf-8") as file:
+        return Ranking.from_dict(json.load(file))

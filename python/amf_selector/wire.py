@@ -1,0 +1,401 @@
+"""The wire contract of amf-selector, mirrored from the Rust crate ``amf-bridge``.
+
+The Rust definitions (``bridge/src/wire.rs``) are the single source of truth. This module mirrors
+them with :mod:`ctypes` structures and integer enums; ``tests/python/test_wire_layout.py``
+compares every struct (field names, offsets, types, counts, size, alignment, iceoryx2 type name)
+and every code table against ``amf-selector wire-layout --json`` so the two languages cannot drift
+apart. iceoryx2 itself checks only the type name, size and alignment of each header.
+
+A request is a :class:`RequestHeader` (the iceoryx2 user header) and a payload of ``u64`` words.
+The header's section table says where each named array lies in the payload: byte offset (a
+multiple of :data:`SECTION_ALIGN`), dtype, shape and byte length. A response is a
+:class:`ResponseHeader` and a payload laid out the same way.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import enum
+import re
+import sys
+from typing import NamedTuple
+
+import numpy as np
+
+if sys.byteorder != "little":  # pragma: no cover - the iceoryx2 wheel is x86_64 only
+    raise ImportError("amf_selector speaks a little-endian wire format")
+
+#: ``b"AMFq"`` read as a little-endian u32: the first field of every request header.
+REQUEST_MAGIC: int = int.from_bytes(b"AMFq", "little")
+#: ``b"AMFr"`` read as a little-endian u32: the first field of every response header.
+RESPONSE_MAGIC: int = int.from_bytes(b"AMFr", "little")
+#: Bumped on every incompatible change of the wire format.
+PROTOCOL_VERSION: int = 1
+#: Capacity of a header's section table.
+MAX_SECTIONS: int = 16
+#: Every section starts at a multiple of this many bytes from the payload start.
+SECTION_ALIGN: int = 64
+#: Capacity of the response's UTF-8 message (NUL padded).
+MESSAGE_CAPACITY: int = 256
+#: Maximum number of dimensions of a section.
+MAX_NDIM: int = 3
+#: Element type of the payload of both directions.
+PAYLOAD_ELEMENT: str = "u64"
+#: Size in bytes of one payload element.
+PAYLOAD_WORD_BYTES: int = 8
+#: Longest accepted instance name.
+MAX_INSTANCE_NAME_LEN: int = 64
+#: The instance used when none is given.
+DEFAULT_INSTANCE: str = "default"
+
+
+class SectionEntry(ctypes.Structure):
+    """Where one named array lies in the payload (Rust ``amf::SectionEntry``).
+
+    Attributes
+    ----------
+    field : int
+        A :class:`Field` code.
+    dtype : int
+        A :class:`DType` code.
+    ndim : int
+        Number of dimensions used in ``shape`` (0 = scalar, up to :data:`MAX_NDIM`).
+    shape : ctypes array of 3 uint64
+        Extent of each dimension; unused dimensions are 0.
+    offset : int
+        Byte offset from the payload start, a multiple of :data:`SECTION_ALIGN`.
+    nbytes : int
+        Byte length, the product of ``shape`` times the dtype's size.
+    """
+
+    _fields_ = [
+        ("field", ctypes.c_uint32),
+        ("dtype", ctypes.c_uint32),
+        ("ndim", ctypes.c_uint32),
+        ("reserved", ctypes.c_uint32),
+        ("shape", ctypes.c_uint64 * MAX_NDIM),
+        ("offset", ctypes.c_uint64),
+        ("nbytes", ctypes.c_uint64),
+    ]
+
+    @staticmethod
+    def type_name() -> str:
+        """Return the iceoryx2 type name, identical to the Rust ``#[type_name]``."""
+        return "amf::SectionEntry"
+
+
+class RequestHeader(ctypes.Structure):
+    """The iceoryx2 user header of a request (Rust ``amf::RequestHeader``).
+
+    Scalar parameters set to 0 select the selector's configured default where the Rust
+    documentation says so (``noise_var``, ``prior_var``, ``temperature``, ``batch_size``,
+    ``max_proxies``).
+    """
+
+    _fields_ = [
+        ("magic", ctypes.c_uint32),
+        ("protocol_version", ctypes.c_uint32),
+        ("request_id", ctypes.c_uint64),
+        ("kind", ctypes.c_uint32),
+        ("objective", ctypes.c_uint32),
+        ("noise_var", ctypes.c_double),
+        ("prior_var", ctypes.c_double),
+        ("seed", ctypes.c_uint64),
+        ("temperature", ctypes.c_double),
+        ("batch_size", ctypes.c_uint32),
+        ("n_tasks", ctypes.c_uint32),
+        ("normalize", ctypes.c_uint32),
+        ("max_proxies", ctypes.c_uint32),
+        ("n_sections", ctypes.c_uint32),
+        ("reserved", ctypes.c_uint32),
+        ("payload_bytes", ctypes.c_uint64),
+        ("sections", SectionEntry * MAX_SECTIONS),
+    ]
+
+    @staticmethod
+    def type_name() -> str:
+        """Return the iceoryx2 type name, identical to the Rust ``#[type_name]``."""
+        return "amf::RequestHeader"
+
+
+class ResponseHeader(ctypes.Structure):
+    """The iceoryx2 user header of a response (Rust ``amf::ResponseHeader``)."""
+
+    _fields_ = [
+        ("magic", ctypes.c_uint32),
+        ("protocol_version", ctypes.c_uint32),
+        ("request_id", ctypes.c_uint64),
+        ("status", ctypes.c_uint32),
+        ("error_field", ctypes.c_uint32),
+        ("mode", ctypes.c_uint32),
+        ("n_sections", ctypes.c_uint32),
+        ("decode_seconds", ctypes.c_double),
+        ("compute_seconds", ctypes.c_double),
+        ("encode_seconds", ctypes.c_double),
+        ("payload_bytes", ctypes.c_uint64),
+        ("message", ctypes.c_uint8 * MESSAGE_CAPACITY),
+        ("sections", SectionEntry * MAX_SECTIONS),
+    ]
+
+    @staticmethod
+    def type_name() -> str:
+        """Return the iceoryx2 type name, identical to the Rust ``#[type_name]``."""
+        return "amf::ResponseHeader"
+
+
+class _WireEnum(enum.IntEnum):
+    """An integer code table whose wire names are the lower-cased member names."""
+
+    @property
+    def wire_name(self) -> str:
+        """The name used on the wire, in npz files, JSON and Python keywords."""
+        return self.name.lower()
+
+    @classmethod
+    def from_name(cls, name: str) -> _WireEnum:
+        """Return the member called ``name`` on the wire.
+
+        Raises
+        ------
+        ValueError
+            If no member has that name.
+        """
+        member = cls.__members__.get(name.upper()) if name == name.lower() else None
+        if member is None:
+            known = ", ".join(repr(m.wire_name) for m in cls)
+            raise ValueError(f"unknown {cls.__name__} {name!r}; expected one of {known}")
+        return member
+
+    @classmethod
+    def table(cls) -> dict[str, int]:
+        """Return the code table as ``{wire name: code}``."""
+        return {m.wire_name: int(m) for m in cls}
+
+
+class DType(_WireEnum):
+    """Element type of a section."""
+
+    F32 = 1
+    U32 = 2
+    F64 = 3
+
+    @property
+    def numpy(self) -> np.dtype:
+        """The little-endian numpy dtype of this element type."""
+        return np.dtype(_NUMPY_DTYPES[self])
+
+    @property
+    def itemsize(self) -> int:
+        """Size of one element in bytes."""
+        return self.numpy.itemsize
+
+
+_NUMPY_DTYPES = {DType.F32: "<f4", DType.U32: "<u4", DType.F64: "<f8"}
+
+
+class Kind(_WireEnum):
+    """What a request asks for.
+
+    ``RANK`` is the generic request of DESIGN.md section 3; ``PING`` checks the envelope and the
+    section table, does no math and answers with an empty success (a health check).
+    """
+
+    RANK = 1
+    PING = 2
+
+
+class Field(_WireEnum):
+    """The named arrays and parameters of the wire contract (DESIGN.md section 3)."""
+
+    # Request arrays.
+    CONDITIONING = 1
+    TARGETS = 2
+    TARGET_WEIGHTS = 3
+    TARGET_TASKS = 4
+    CANDIDATES = 5
+    CANDIDATE_BLOCK = 6
+    BLOCK_TASK = 7
+    BLOCK_WEIGHT = 8
+    TASK_COUNTS = 9
+    # Response arrays.
+    RANKING_TASK = 32
+    RANKING_SCORE = 33
+    PICKS = 34
+    DIAG_MEAN_VARIANCE = 35
+    DIAG_EFFECTIVE_SAMPLE_SIZE = 36
+    DIAG_TARGET_COUNT = 37
+    # Header fields and parameters, named by errors.
+    HEADER = 64
+    PAYLOAD = 65
+    KIND = 66
+    OBJECTIVE = 67
+    NOISE_VAR = 68
+    PRIOR_VAR = 69
+    NORMALIZE = 70
+    BATCH_SIZE = 71
+    SEED = 72
+    N_TASKS = 73
+    TEMPERATURE = 74
+    MAX_PROXIES = 75
+
+
+class ErrorCode(_WireEnum):
+    """Status of a response; every error names a field and, where one applies, the limit."""
+
+    OK = 0
+    BAD_MAGIC = 1
+    VERSION_MISMATCH = 2
+    BAD_PARAMETER = 3
+    BAD_SECTION = 4
+    MISSING_FIELD = 5
+    DUPLICATE_FIELD = 6
+    BAD_DTYPE = 7
+    BAD_SHAPE = 8
+    NON_FINITE = 9
+    NEGATIVE_VALUE = 10
+    OUT_OF_RANGE = 11
+    LIMIT_EXCEEDED = 12
+    UNSUPPORTED = 13
+    NUMERICAL = 14
+    INTERNAL = 15
+
+
+class Objective(_WireEnum):
+    """The objective a ``rank`` request optimises (DESIGN.md section 3)."""
+
+    AMF = 0
+    VTL = 1
+    UNCERTAINTY = 2
+    UNIFORM = 3
+    REBALANCE = 4
+
+
+class Mode(_WireEnum):
+    """How the selector computed the scores."""
+
+    EXACT = 0
+
+
+class SectionSpec(NamedTuple):
+    """The contract of one request or response array: wire dtype and dimension names."""
+
+    field: Field
+    dtype: DType
+    dims: tuple[str, ...]
+
+
+#: Request arrays in the order the client lays them out in the payload.
+REQUEST_SECTIONS: tuple[SectionSpec, ...] = (
+    SectionSpec(Field.CONDITIONING, DType.F32, ("n_D", "d")),
+    SectionSpec(Field.TARGETS, DType.F32, ("N", "d")),
+    SectionSpec(Field.TARGET_WEIGHTS, DType.F32, ("N",)),
+    SectionSpec(Field.TARGET_TASKS, DType.U32, ("N",)),
+    SectionSpec(Field.CANDIDATES, DType.F32, ("R", "d")),
+    SectionSpec(Field.CANDIDATE_BLOCK, DType.U32, ("R",)),
+    SectionSpec(Field.BLOCK_TASK, DType.U32, ("K",)),
+    SectionSpec(Field.BLOCK_WEIGHT, DType.F32, ("K",)),
+    SectionSpec(Field.TASK_COUNTS, DType.U32, ("T",)),
+)
+
+#: Response arrays.
+RESPONSE_SECTIONS: tuple[SectionSpec, ...] = (
+    SectionSpec(Field.RANKING_TASK, DType.U32, ("n_ranked",)),
+    SectionSpec(Field.RANKING_SCORE, DType.F64, ("n_ranked",)),
+    SectionSpec(Field.PICKS, DType.U32, ("B",)),
+    SectionSpec(Field.DIAG_MEAN_VARIANCE, DType.F64, ("T",)),
+    SectionSpec(Field.DIAG_EFFECTIVE_SAMPLE_SIZE, DType.F64, ("T",)),
+    SectionSpec(Field.DIAG_TARGET_COUNT, DType.U32, ("T",)),
+)
+
+
+class ServiceNames(NamedTuple):
+    """The iceoryx2 service names of one selector instance."""
+
+    rank: str
+    request_ready: str
+    response_ready: str
+
+
+_INSTANCE_RE = re.compile(rf"[A-Za-z0-9_-]{{1,{MAX_INSTANCE_NAME_LEN}}}")
+
+
+def validate_instance_name(name: str) -> str:
+    """Check an instance name: ``[A-Za-z0-9_-]{1,64}`` (it becomes part of file names).
+
+    Parameters
+    ----------
+    name : str
+        The instance name.
+
+    Returns
+    -------
+    str
+        ``name``, unchanged.
+
+    Raises
+    ------
+    ValueError
+        If the name is empty, too long or contains another character.
+    """
+    if not isinstance(name, str) or _INSTANCE_RE.fullmatch(name) is None:
+        raise ValueError(
+            f"instance name {name!r} is invalid: use 1 to {MAX_INSTANCE_NAME_LEN} ASCII letters, "
+            "digits, '-' or '_' (names become shared-memory file names)"
+        )
+    return name
+
+
+def service_names(instance: str) -> ServiceNames:
+    """Return the service names of ``instance`` (``"{instance}"`` gives the template).
+
+    Parameters
+    ----------
+    instance : str
+        A valid instance name, or the literal ``"{instance}"`` for the placeholder form.
+
+    Returns
+    -------
+    ServiceNames
+        The request-response service and its two companion event services.
+    """
+    if instance != "{instance}":
+        validate_instance_name(instance)
+    rank = f"amf-selector/{instance}/rank"
+    return ServiceNames(
+        rank=rank, request_ready=f"{rank}/request-ready", response_ready=f"{rank}/response-ready"
+    )
+
+
+def align_up(value: int, align: int = SECTION_ALIGN) -> int:
+    """Round ``value`` up to a multiple of ``align``."""
+    return -(-value // align) * align
+
+
+__all__ = [
+    "DEFAULT_INSTANCE",
+    "MAX_INSTANCE_NAME_LEN",
+    "MAX_NDIM",
+    "MAX_SECTIONS",
+    "MESSAGE_CAPACITY",
+    "PAYLOAD_ELEMENT",
+    "PAYLOAD_WORD_BYTES",
+    "PROTOCOL_VERSION",
+    "REQUEST_MAGIC",
+    "REQUEST_SECTIONS",
+    "RESPONSE_MAGIC",
+    "RESPONSE_SECTIONS",
+    "DType",
+    "ErrorCode",
+    "Field",
+    "Kind",
+    "Mode",
+    "Objective",
+    "RequestHeader",
+    "ResponseHeader",
+    "SectionEntry",
+    "SectionSpec",
+    "ServiceNames",
+    "align_up",
+    "service_names",
+    "validate_instance_name",
+]
