@@ -1,5 +1,6 @@
 #!/usr/bin/env bash
-# The whole test suite, as CI runs it: set-up, lints, Rust unit and multi-process tests, pytest.
+# The whole test suite, as CI runs it: set-up, Rust lints, Rust unit and multi-process tests, and
+# pytest (which includes the ruff lint and format checks of all Python code).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh
@@ -8,9 +9,6 @@ echo "==> cargo fmt --check"
 cargo fmt --all -- --check
 echo "==> cargo clippy -D warnings"
 cargo clippy --release --workspace --all-targets --quiet -- -D warnings
-echo "==> ruff"
-.venv/bin/ruff check python tests/python
-.venv/bin/ruff format --check python tests/python
 
 echo "==> cargo test (release)"
 cargo test --release --workspace

@@ -283,7 +283,8 @@ fn negative_weights_and_ids_out_of_range() {
 #[test]
 fn parameter_errors() {
     let (header, payload) = small_request().encode(1);
-    let cases: [(fn(&mut RequestHeader), ErrorCode, FieldId); 7] = [
+    type Case = (fn(&mut RequestHeader), ErrorCode, FieldId);
+    let cases: [Case; 7] = [
         (
             |h| h.objective = 9,
             ErrorCode::BadParameter,

@@ -54,7 +54,7 @@ fn bad(code: ErrorCode, field: FieldId, message: String) -> WireError {
     WireError::new(code, field, message)
 }
 
-fn scalar<'a>(arrays: &'a BTreeMap<String, NpyArray>, field: FieldId) -> Result<Option<&'a NpyData>, WireError> {
+fn scalar(arrays: &BTreeMap<String, NpyArray>, field: FieldId) -> Result<Option<&NpyData>, WireError> {
     let Some(a) = arrays.get(field.name()) else { return Ok(None) };
     if a.shape.iter().product::<usize>() != 1 {
         return Err(bad(ErrorCode::BadShape, field, format!("{} must be a scalar (0-d array), got shape {:?}", field.name(), a.shape)));

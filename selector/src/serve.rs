@@ -105,14 +105,25 @@ pub fn serve(config: &Config) -> Result<(), ServeError> {
         }
         CallbackProgression::Continue
     };
-    let result = waitset.wait_and_process(on_event);
-    match result {
-        Ok(WaitSetRunResult::TerminationRequest | WaitSetRunResult::Interrupt) => {
-            tracing::info!(answered, "shutting down on signal");
+    let mut on_event = on_event;
+    loop {
+        match waitset.wait_and_process(&mut on_event) {
+            // EINTR from any signal (SIGCONT after SIGSTOP, SIGWINCH, ...): wait again. A real
+            // SIGINT/SIGTERM is seen by the next wait, which then returns TerminationRequest.
+            Ok(WaitSetRunResult::Interrupt) => continue,
+            Ok(WaitSetRunResult::TerminationRequest) => {
+                tracing::info!("shutting down on signal");
+                break;
+            }
+            Ok(other) => {
+                tracing::info!(?other, "event loop ended");
+                break;
+            }
+            Err(e) => return Err(ServeError::Iceoryx(format!("waitset failed: {e:?}"))),
         }
-        Ok(other) => tracing::info!(?other, answered, "event loop ended"),
-        Err(e) => return Err(ServeError::Iceoryx(format!("waitset failed: {e:?}"))),
     }
+    drop(on_event);
+    tracing::info!(answered, "stopped");
     Ok(())
 }
 
