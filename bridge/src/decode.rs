@@ -15,9 +15,19 @@ pub fn is_request_field(field: FieldId) -> bool {
 }
 
 /// Checks a `ping`: the envelope and the section table, not the values.
-pub fn decode_ping(header: &RequestHeader, payload: &[u8], limits: &Limits) -> Result<(), WireError> {
+pub fn decode_ping(
+    header: &RequestHeader,
+    payload: &[u8],
+    limits: &Limits,
+) -> Result<(), WireError> {
     check_envelope(header, limits)?;
-    SectionTable::parse(&header.sections, header.n_sections, payload, header.payload_bytes, is_request_field)?;
+    SectionTable::parse(
+        &header.sections,
+        header.n_sections,
+        payload,
+        header.payload_bytes,
+        is_request_field,
+    )?;
     Ok(())
 }
 
@@ -35,7 +45,11 @@ pub fn decode_request<'a>(
 ) -> Result<RankRequestView<'a>, WireError> {
     check_envelope(header, limits)?;
     if request_kind(header) != Some(RequestKind::Rank) {
-        return fail(ErrorCode::Unsupported, FieldId::Kind, "this is not a rank request");
+        return fail(
+            ErrorCode::Unsupported,
+            FieldId::Kind,
+            "this is not a rank request",
+        );
     }
     let table = SectionTable::parse(
         &header.sections,

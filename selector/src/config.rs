@@ -61,9 +61,15 @@ impl Default for EngineConfig {
 #[derive(Debug, thiserror::Error)]
 pub enum ConfigError {
     #[error("cannot read config file {path}: {source}")]
-    Read { path: PathBuf, source: std::io::Error },
+    Read {
+        path: PathBuf,
+        source: std::io::Error,
+    },
     #[error("config file {path} is not valid: {source}")]
-    Parse { path: PathBuf, source: toml::de::Error },
+    Parse {
+        path: PathBuf,
+        source: toml::de::Error,
+    },
     #[error("config file {path}: {message}")]
     Invalid { path: PathBuf, message: String },
 }
@@ -71,26 +77,47 @@ pub enum ConfigError {
 impl Config {
     /// Reads `path`, or returns the defaults when `path` is `None`.
     pub fn load(path: Option<&Path>) -> Result<Self, ConfigError> {
-        let Some(path) = path else { return Ok(Self::default()) };
-        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read { path: path.into(), source })?;
-        let config: Config = toml::from_str(&text).map_err(|source| ConfigError::Parse { path: path.into(), source })?;
-        config.check().map_err(|message| ConfigError::Invalid { path: path.into(), message })?;
+        let Some(path) = path else {
+            return Ok(Self::default());
+        };
+        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read {
+            path: path.into(),
+            source,
+        })?;
+        let config: Config = toml::from_str(&text).map_err(|source| ConfigError::Parse {
+            path: path.into(),
+            source,
+        })?;
+        config.check().map_err(|message| ConfigError::Invalid {
+            path: path.into(),
+            message,
+        })?;
         Ok(config)
     }
 
     fn check(&self) -> Result<(), String> {
         let positive = |v: f64| v.is_finite() && v > 0.0;
         if !positive(self.defaults.noise_var) {
-            return Err(format!("defaults.noise_var must be finite and > 0, got {}", self.defaults.noise_var));
+            return Err(format!(
+                "defaults.noise_var must be finite and > 0, got {}",
+                self.defaults.noise_var
+            ));
         }
         if !positive(self.defaults.prior_var) {
-            return Err(format!("defaults.prior_var must be finite and > 0, got {}", self.defaults.prior_var));
+            return Err(format!(
+                "defaults.prior_var must be finite and > 0, got {}",
+                self.defaults.prior_var
+            ));
         }
         if self.engine.threads == 0 {
             return Err("engine.threads must be at least 1".into());
         }
-        if self.service.qos.max_clients == 0 || self.service.qos.max_active_requests_per_client == 0 {
-            return Err("service.qos.max_clients and max_active_requests_per_client must be at least 1".into());
+        if self.service.qos.max_clients == 0 || self.service.qos.max_active_requests_per_client == 0
+        {
+            return Err(
+                "service.qos.max_clients and max_active_requests_per_client must be at least 1"
+                    .into(),
+            );
         }
         if self.service.cleanup_interval_ms == 0 {
             return Err("service.cleanup_interval_ms must be at least 1".into());

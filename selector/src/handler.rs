@@ -27,11 +27,19 @@ fn engine_error(e: EngineError) -> WireError {
         EngineErrorKind::InvalidInput => ErrorCode::BadParameter,
         EngineErrorKind::Numerical => ErrorCode::Numerical,
     };
-    WireError::new(code, FieldId::from_name(e.field).unwrap_or(FieldId::Payload), e.message)
+    WireError::new(
+        code,
+        FieldId::from_name(e.field).unwrap_or(FieldId::Payload),
+        e.message,
+    )
 }
 
 /// Validates and ranks one request; decode time is recorded in the outcome.
-pub fn rank_request(header: &RequestHeader, payload: &[u8], config: &HandlerConfig) -> Result<RankOutcome, WireError> {
+pub fn rank_request(
+    header: &RequestHeader,
+    payload: &[u8],
+    config: &HandlerConfig,
+) -> Result<RankOutcome, WireError> {
     let started = Instant::now();
     let view = decode_request(header, payload, &config.limits, &config.defaults)?;
     let decode_us = started.elapsed().as_secs_f64() * 1e6;
@@ -41,7 +49,11 @@ pub fn rank_request(header: &RequestHeader, payload: &[u8], config: &HandlerConf
 }
 
 /// Like [`rank_request`], but a panic anywhere inside becomes an `internal` error.
-pub fn rank_request_guarded(header: &RequestHeader, payload: &[u8], config: &HandlerConfig) -> Result<RankOutcome, WireError> {
+pub fn rank_request_guarded(
+    header: &RequestHeader,
+    payload: &[u8],
+    config: &HandlerConfig,
+) -> Result<RankOutcome, WireError> {
     catch_unwind(AssertUnwindSafe(|| rank_request(header, payload, config))).unwrap_or_else(|panic| {
         let what = panic
             .downcast_ref::<&str>()
@@ -58,7 +70,11 @@ pub fn rank_request_guarded(header: &RequestHeader, payload: &[u8], config: &Han
 }
 
 /// The full response (header and payload words) to one request.
-pub fn answer(header: &RequestHeader, payload: &[u8], config: &HandlerConfig) -> (ResponseHeader, Vec<u64>) {
+pub fn answer(
+    header: &RequestHeader,
+    payload: &[u8],
+    config: &HandlerConfig,
+) -> (ResponseHeader, Vec<u64>) {
     if request_kind(header) == Some(RequestKind::Ping) {
         return match decode_ping(header, payload, &config.limits) {
             Ok(()) => (empty_success(header.request_id), vec![0]),

@@ -65,14 +65,19 @@ enum Command {
 fn init_logging() {
     let filter = tracing_subscriber::EnvFilter::try_from_default_env()
         .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
-    tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).init();
+    tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .init();
 }
 
 fn handler_config(config: &Config) -> HandlerConfig {
     HandlerConfig {
         limits: config.limits,
         defaults: config.defaults,
-        engine: engine::EngineOptions { threads: config.engine.threads },
+        engine: engine::EngineOptions {
+            threads: config.engine.threads,
+        },
     }
 }
 
@@ -87,7 +92,11 @@ fn run(cli: Cli) -> Result<(), Box<dyn std::error::Error>> {
             amf_bridge::service::validate_instance_name(&config.service.instance)?;
             serve::serve(&config)?;
         }
-        Command::Rank { input, output, config } => {
+        Command::Rank {
+            input,
+            output,
+            config,
+        } => {
             let config = Config::load(config.as_deref())?;
             let outcome = offline::rank_file(&input, &handler_config(&config))?;
             if output.as_os_str() == "-" {
@@ -97,7 +106,10 @@ fn run(cli: Cli) -> Result<(), Box<dyn std::error::Error>> {
             }
         }
         Command::WireLayout { json: _ } => {
-            println!("{}", serde_json::to_string_pretty(&amf_bridge::layout::wire_layout())?);
+            println!(
+                "{}",
+                serde_json::to_string_pretty(&amf_bridge::layout::wire_layout())?
+            );
         }
         Command::PrintConfig => print!("{}", Config::default().to_toml()),
     }

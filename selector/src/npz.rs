@@ -40,7 +40,10 @@ pub struct NpyArray {
 #[derive(Debug, thiserror::Error)]
 pub enum NpzError {
     #[error("cannot open {path}: {source}")]
-    Open { path: String, source: std::io::Error },
+    Open {
+        path: String,
+        source: std::io::Error,
+    },
     #[error("{path} is not a valid .npz (zip) archive: {detail}")]
     Zip { path: String, detail: String },
     #[error("array {name:?}: {detail}")]
@@ -50,18 +53,34 @@ pub enum NpzError {
 /// Reads every array of an `.npz` file, keyed by name (without the `.npy` suffix).
 pub fn read_npz(path: &Path) -> Result<BTreeMap<String, NpyArray>, NpzError> {
     let p = path.display().to_string();
-    let file = std::fs::File::open(path).map_err(|source| NpzError::Open { path: p.clone(), source })?;
-    let mut archive = zip::ZipArchive::new(file).map_err(|e| NpzError::Zip { path: p.clone(), detail: e.to_string() })?;
+    let file = std::fs::File::open(path).map_err(|source| NpzError::Open {
+        path: p.clone(),
+        source,
+    })?;
+    let mut archive = zip::ZipArchive::new(file).map_err(|e| NpzError::Zip {
+        path: p.clone(),
+        detail: e.to_string(),
+    })?;
     let mut arrays = BTreeMap::new();
     for i in 0..archive.len() {
-        let mut entry = archive.by_index(i).map_err(|e| NpzError::Zip { path: p.clone(), detail: e.to_string() })?;
-        let raw_name = entry.name().map_err(|e| NpzError::Zip { path: p.clone(), detail: e.to_string() })?;
+        let mut entry = archive.by_index(i).map_err(|e| NpzError::Zip {
+            path: p.clone(),
+            detail: e.to_string(),
+        })?;
+        let raw_name = entry.name().map_err(|e| NpzError::Zip {
+            path: p.clone(),
+            detail: e.to_string(),
+        })?;
         let name = raw_name.trim_end_matches(".npy").to_string();
         let mut bytes = Vec::with_capacity(entry.size() as usize);
-        entry
-            .read_to_end(&mut bytes)
-            .map_err(|e| NpzError::Array { name: name.clone(), detail: e.to_string() })?;
-        let array = parse_npy(&bytes).map_err(|detail| NpzError::Array { name: name.clone(), detail })?;
+        entry.read_to_end(&mut bytes).map_err(|e| NpzError::Array {
+            name: name.clone(),
+            detail: e.to_string(),
+        })?;
+        let array = parse_npy(&bytes).map_err(|detail| NpzError::Array {
+            name: name.clone(),
+            detail,
+        })?;
         arrays.insert(name, array);
     }
     Ok(arrays)
@@ -79,17 +98,27 @@ pub fn parse_npy(bytes: &[u8]) -> Result<NpyArray, String> {
             if bytes.len() < 12 {
                 return Err("truncated header".into());
             }
-            (u32::from_le_bytes([bytes[8], bytes[9], bytes[10], bytes[11]]) as usize, 12)
+            (
+                u32::from_le_bytes([bytes[8], bytes[9], bytes[10], bytes[11]]) as usize,
+                12,
+            )
         }
         v => return Err(format!("unsupported .npy format version {v}")),
     };
-    let end = start.checked_add(header_len).filter(|&e| e <= bytes.len()).ok_or("truncated header")?;
+    let end = start
+        .checked_add(header_len)
+        .filter(|&e| e <= bytes.len())
+        .ok_or("truncated header")?;
     let header = std::str::from_utf8(&bytes[start..end]).map_err(|_| "header is not text")?;
     let descr = dict_value(header, "descr").ok_or("header has no 'descr'")?;
     let descr = descr.trim_matches(|c| c == '\'' || c == '"').to_string();
-    let fortran = dict_value(header, "fortran_order").ok_or("header has no 'fortran_order'")? == "True";
+    let fortran =
+        dict_value(header, "fortran_order").ok_or("header has no 'fortran_order'")? == "True";
     let shape = parse_shape(dict_value(header, "shape").ok_or("header has no 'shape'")?)?;
-    let count = shape.iter().try_fold(1usize, |a, &s| a.checked_mul(s)).ok_or("shape overflows")?;
+    let count = shape
+        .iter()
+        .try_fold(1usize, |a, &s| a.checked_mul(s))
+        .ok_or("shape overflows")?;
     let body = &bytes[end..];
     let mut data = decode_body(&descr, body, count)?;
     if fortran && shape.len() > 1 {
@@ -118,18 +147,27 @@ fn parse_shape(text: &str) -> Result<Vec<usize>, String> {
         .split(',')
         .map(str::trim)
         .filter(|s| !s.is_empty())
-        .map(|s| s.trim_end_matches('L').parse::<usize>().map_err(|_| format!("bad shape {text}")))
+        .map(|s| {
+            s.trim_end_matches('L')
+                .parse::<usize>()
+                .map_err(|_| format!("bad shape {text}"))
+        })
         .collect()
 }
 
 fn decode_body(descr: &str, body: &[u8], count: usize) -> Result<NpyData, String> {
     let (order, kind, size) = split_descr(descr)?;
     if order == '>' && size > 1 {
-        return Err(format!("big-endian dtype {descr} is not supported; use little-endian"));
+        return Err(format!(
+            "big-endian dtype {descr} is not supported; use little-endian"
+        ));
     }
     let need = count.checked_mul(size).ok_or("array too large")?;
     if body.len() < need {
-        return Err(format!("holds {} bytes, shape and dtype {descr} need {need}", body.len()));
+        return Err(format!(
+            "holds {} bytes, shape and dtype {descr} need {need}",
+            body.len()
+        ));
     }
     let chunks = body[..need].chunks_exact(size.max(1));
     let fixed = |c: &[u8]| -> [u8; 8] {
@@ -138,8 +176,16 @@ fn decode_body(descr: &str, body: &[u8], count: usize) -> Result<NpyData, String
         b
     };
     Ok(match (kind, size) {
-        ('f', 4) => NpyData::Float(chunks.map(|c| f32::from_le_bytes(c.try_into().unwrap()) as f64).collect()),
-        ('f', 8) => NpyData::Float(chunks.map(|c| f64::from_le_bytes(c.try_into().unwrap())).collect()),
+        ('f', 4) => NpyData::Float(
+            chunks
+                .map(|c| f32::from_le_bytes(c.try_into().unwrap()) as f64)
+                .collect(),
+        ),
+        ('f', 8) => NpyData::Float(
+            chunks
+                .map(|c| f64::from_le_bytes(c.try_into().unwrap()))
+                .collect(),
+        ),
         ('i', 1 | 2 | 4 | 8) => NpyData::Int(
             chunks
                 .map(|c| {
@@ -148,7 +194,11 @@ fn decode_body(descr: &str, body: &[u8], count: usize) -> Result<NpyData, String
                 })
                 .collect(),
         ),
-        ('u', 1 | 2 | 4 | 8) => NpyData::Int(chunks.map(|c| u64::from_le_bytes(fixed(c)) as i128).collect()),
+        ('u', 1 | 2 | 4 | 8) => NpyData::Int(
+            chunks
+                .map(|c| u64::from_le_bytes(fixed(c)) as i128)
+                .collect(),
+        ),
         ('b', 1) => NpyData::Bool(chunks.map(|c| c[0] != 0).collect()),
         ('U', _) => {
             let width = size;
@@ -168,10 +218,18 @@ fn decode_body(descr: &str, body: &[u8], count: usize) -> Result<NpyData, String
         ('S', _) => NpyData::Str(
             body[..need]
                 .chunks_exact(size.max(1))
-                .map(|c| String::from_utf8_lossy(c).trim_end_matches('\0').to_string())
+                .map(|c| {
+                    String::from_utf8_lossy(c)
+                        .trim_end_matches('\0')
+                        .to_string()
+                })
                 .collect(),
         ),
-        _ => return Err(format!("dtype {descr} is not supported (use float32/64, integers, bool or str)")),
+        _ => {
+            return Err(format!(
+                "dtype {descr} is not supported (use float32/64, integers, bool or str)"
+            ))
+        }
     })
 }
 
@@ -180,7 +238,10 @@ fn split_descr(descr: &str) -> Result<(char, char, usize), String> {
     let mut chars = descr.chars();
     let order = chars.next().ok_or("empty dtype")?;
     let kind = chars.next().ok_or("dtype has no kind")?;
-    let n: usize = chars.as_str().parse().map_err(|_| format!("dtype {descr} is not supported"))?;
+    let n: usize = chars
+        .as_str()
+        .parse()
+        .map_err(|_| format!("dtype {descr} is not supported"))?;
     let size = if kind == 'U' { n * 4 } else { n };
     Ok((order, kind, size))
 }
@@ -220,7 +281,10 @@ mod tests {
     use super::*;
 
     fn npy(descr: &str, fortran: bool, shape: &str, body: &[u8]) -> Vec<u8> {
-        let mut header = format!("{{'descr': '{descr}', 'fortran_order': {}, 'shape': {shape}, }}", if fortran { "True" } else { "False" });
+        let mut header = format!(
+            "{{'descr': '{descr}', 'fortran_order': {}, 'shape': {shape}, }}",
+            if fortran { "True" } else { "False" }
+        );
         while (10 + header.len() + 1) % 64 != 0 {
             header.push(' ');
         }
@@ -234,15 +298,25 @@ mod tests {
 
     #[test]
     fn reads_floats_ints_and_strings() {
-        let body: Vec<u8> = [1.5f32, -2.0, 3.25].iter().flat_map(|v| v.to_le_bytes()).collect();
+        let body: Vec<u8> = [1.5f32, -2.0, 3.25]
+            .iter()
+            .flat_map(|v| v.to_le_bytes())
+            .collect();
         let a = parse_npy(&npy("<f4", false, "(3,)", &body)).unwrap();
         assert_eq!(a.shape, vec![3]);
         assert_eq!(a.data, NpyData::Float(vec![1.5, -2.0, 3.25]));
 
         let body: Vec<u8> = [-1i16, 7].iter().flat_map(|v| v.to_le_bytes()).collect();
-        assert_eq!(parse_npy(&npy("<i2", false, "(2,)", &body)).unwrap().data, NpyData::Int(vec![-1, 7]));
+        assert_eq!(
+            parse_npy(&npy("<i2", false, "(2,)", &body)).unwrap().data,
+            NpyData::Int(vec![-1, 7])
+        );
 
-        let body: Vec<u8> = "amf".chars().flat_map(|c| (c as u32).to_le_bytes()).chain([0u8; 4]).collect();
+        let body: Vec<u8> = "amf"
+            .chars()
+            .flat_map(|c| (c as u32).to_le_bytes())
+            .chain([0u8; 4])
+            .collect();
         let s = parse_npy(&npy("<U4", false, "()", &body)).unwrap();
         assert_eq!(s.shape, Vec::<usize>::new());
         assert_eq!(s.data, NpyData::Str(vec!["amf".into()]));
@@ -251,7 +325,10 @@ mod tests {
     #[test]
     fn fortran_order_becomes_c_order() {
         // [[1, 2, 3], [4, 5, 6]] stored column by column.
-        let body: Vec<u8> = [1.0f64, 4.0, 2.0, 5.0, 3.0, 6.0].iter().flat_map(|v| v.to_le_bytes()).collect();
+        let body: Vec<u8> = [1.0f64, 4.0, 2.0, 5.0, 3.0, 6.0]
+            .iter()
+            .flat_map(|v| v.to_le_bytes())
+            .collect();
         let a = parse_npy(&npy("<f8", true, "(2, 3)", &body)).unwrap();
         assert_eq!(a.data, NpyData::Float(vec![1.0, 2.0, 3.0, 4.0, 5.0, 6.0]));
     }

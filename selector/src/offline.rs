@@ -24,7 +24,10 @@ pub enum OfflineError {
     #[error("{0}")]
     Request(#[from] WireError),
     #[error("cannot write {path}: {source}")]
-    Write { path: String, source: std::io::Error },
+    Write {
+        path: String,
+        source: std::io::Error,
+    },
 }
 
 /// Array fields in the canonical section order, with their wire dtype.
@@ -54,31 +57,67 @@ fn bad(code: ErrorCode, field: FieldId, message: String) -> WireError {
     WireError::new(code, field, message)
 }
 
-fn scalar(arrays: &BTreeMap<String, NpyArray>, field: FieldId) -> Result<Option<&NpyData>, WireError> {
-    let Some(a) = arrays.get(field.name()) else { return Ok(None) };
+fn scalar(
+    arrays: &BTreeMap<String, NpyArray>,
+    field: FieldId,
+) -> Result<Option<&NpyData>, WireError> {
+    let Some(a) = arrays.get(field.name()) else {
+        return Ok(None);
+    };
     if a.shape.iter().product::<usize>() != 1 {
-        return Err(bad(ErrorCode::BadShape, field, format!("{} must be a scalar (0-d array), got shape {:?}", field.name(), a.shape)));
+        return Err(bad(
+            ErrorCode::BadShape,
+            field,
+            format!(
+                "{} must be a scalar (0-d array), got shape {:?}",
+                field.name(),
+                a.shape
+            ),
+        ));
     }
     Ok(Some(&a.data))
 }
 
-fn scalar_f64(arrays: &BTreeMap<String, NpyArray>, field: FieldId) -> Result<Option<f64>, WireError> {
+fn scalar_f64(
+    arrays: &BTreeMap<String, NpyArray>,
+    field: FieldId,
+) -> Result<Option<f64>, WireError> {
     Ok(match scalar(arrays, field)? {
         None => None,
         Some(NpyData::Float(v)) => Some(v[0]),
         Some(NpyData::Int(v)) => Some(v[0] as f64),
-        Some(other) => return Err(bad(ErrorCode::BadDtype, field, format!("{} must be a number, got {}", field.name(), other.kind()))),
+        Some(other) => {
+            return Err(bad(
+                ErrorCode::BadDtype,
+                field,
+                format!("{} must be a number, got {}", field.name(), other.kind()),
+            ))
+        }
     })
 }
 
-fn scalar_int(arrays: &BTreeMap<String, NpyArray>, field: FieldId, max: u64) -> Result<Option<u64>, WireError> {
+fn scalar_int(
+    arrays: &BTreeMap<String, NpyArray>,
+    field: FieldId,
+    max: u64,
+) -> Result<Option<u64>, WireError> {
     Ok(match scalar(arrays, field)? {
         None => None,
         Some(NpyData::Int(v)) if (0..=max as i128).contains(&v[0]) => Some(v[0] as u64),
         Some(NpyData::Int(v)) => {
-            return Err(bad(ErrorCode::BadParameter, field, format!("{} = {} is outside 0..={max}", field.name(), v[0])))
+            return Err(bad(
+                ErrorCode::BadParameter,
+                field,
+                format!("{} = {} is outside 0..={max}", field.name(), v[0]),
+            ))
         }
-        Some(other) => return Err(bad(ErrorCode::BadDtype, field, format!("{} must be an integer, got {}", field.name(), other.kind()))),
+        Some(other) => {
+            return Err(bad(
+                ErrorCode::BadDtype,
+                field,
+                format!("{} must be an integer, got {}", field.name(), other.kind()),
+            ))
+        }
     })
 }
 
@@ -86,11 +125,19 @@ fn params(arrays: &BTreeMap<String, NpyArray>) -> Result<RequestParams, WireErro
     let mut p = RequestParams::default();
     if let Some(o) = scalar(arrays, FieldId::ObjectiveParam)? {
         let NpyData::Str(s) = o else {
-            return Err(bad(ErrorCode::BadDtype, FieldId::ObjectiveParam, "objective must be a string".into()));
+            return Err(bad(
+                ErrorCode::BadDtype,
+                FieldId::ObjectiveParam,
+                "objective must be a string".into(),
+            ));
         };
         p.objective = Objective::from_name(&s[0]).ok_or_else(|| {
             let names: Vec<_> = Objective::ALL.iter().map(|o| o.name()).collect();
-            bad(ErrorCode::BadParameter, FieldId::ObjectiveParam, format!("objective {:?} is unknown; use one of {names:?}", s[0]))
+            bad(
+                ErrorCode::BadParameter,
+                FieldId::ObjectiveParam,
+                format!("objective {:?} is unknown; use one of {names:?}", s[0]),
+            )
         })?;
     }
     p.noise_var = scalar_f64(arrays, FieldId::NoiseVar)?;
@@ -99,7 +146,13 @@ fn params(arrays: &BTreeMap<String, NpyArray>) -> Result<RequestParams, WireErro
         p.normalize = match n {
             NpyData::Bool(v) => v[0],
             NpyData::Int(v) if v[0] == 0 || v[0] == 1 => v[0] == 1,
-            _ => return Err(bad(ErrorCode::BadParameter, FieldId::Normalize, "normalize must be a bool".into())),
+            _ => {
+                return Err(bad(
+                    ErrorCode::BadParameter,
+                    FieldId::Normalize,
+                    "normalize must be a bool".into(),
+                ))
+            }
         };
     }
     if let Some(b) = scalar_int(arrays, FieldId::BatchSize, u32::MAX as u64)? {
@@ -116,56 +169,109 @@ fn params(arrays: &BTreeMap<String, NpyArray>) -> Result<RequestParams, WireErro
 fn wire_bytes(field: FieldId, dtype: DType, a: &NpyArray) -> Result<Vec<u8>, WireError> {
     let name = field.name();
     match (dtype, &a.data) {
-        (DType::F32, NpyData::Float(v)) => Ok(v.iter().flat_map(|&x| (x as f32).to_le_bytes()).collect()),
-        (DType::F32, NpyData::Int(v)) => Ok(v.iter().flat_map(|&x| (x as f32).to_le_bytes()).collect()),
+        (DType::F32, NpyData::Float(v)) => {
+            Ok(v.iter().flat_map(|&x| (x as f32).to_le_bytes()).collect())
+        }
+        (DType::F32, NpyData::Int(v)) => {
+            Ok(v.iter().flat_map(|&x| (x as f32).to_le_bytes()).collect())
+        }
         (DType::U32, NpyData::Int(v)) => {
             if let Some(i) = v.iter().position(|&x| !(0..=u32::MAX as i128).contains(&x)) {
-                return Err(bad(ErrorCode::OutOfRange, field, format!("{name}[{i}] = {} does not fit an unsigned 32-bit id", v[i])));
+                return Err(bad(
+                    ErrorCode::OutOfRange,
+                    field,
+                    format!("{name}[{i}] = {} does not fit an unsigned 32-bit id", v[i]),
+                ));
             }
             Ok(v.iter().flat_map(|&x| (x as u32).to_le_bytes()).collect())
         }
-        (_, data) => Err(bad(ErrorCode::BadDtype, field, format!("{name} must be {} (numbers), got {} ({})", dtype.name(), data.kind(), a.descr))),
+        (_, data) => Err(bad(
+            ErrorCode::BadDtype,
+            field,
+            format!(
+                "{name} must be {} (numbers), got {} ({})",
+                dtype.name(),
+                data.kind(),
+                a.descr
+            ),
+        )),
     }
 }
 
 /// Ranks the request stored in `input`.
 pub fn rank_file(input: &Path, config: &HandlerConfig) -> Result<RankOutcome, OfflineError> {
     let arrays = read_npz(input)?;
-    let known = |k: &str| ARRAY_FIELDS.iter().any(|(f, _)| f.name() == k) || PARAM_FIELDS.iter().any(|f| f.name() == k);
+    let known = |k: &str| {
+        ARRAY_FIELDS.iter().any(|(f, _)| f.name() == k)
+            || PARAM_FIELDS.iter().any(|f| f.name() == k)
+    };
     if let Some(unknown) = arrays.keys().find(|k| !known(k)) {
         let mut names: Vec<&str> = ARRAY_FIELDS.iter().map(|(f, _)| f.name()).collect();
         names.extend(PARAM_FIELDS.iter().map(|f| f.name()));
-        return Err(bad(ErrorCode::BadSection, FieldId::Payload, format!("unknown key {unknown:?} in {}; known keys: {names:?}", input.display())).into());
+        return Err(bad(
+            ErrorCode::BadSection,
+            FieldId::Payload,
+            format!(
+                "unknown key {unknown:?} in {}; known keys: {names:?}",
+                input.display()
+            ),
+        )
+        .into());
     }
     let params = params(&arrays)?;
     let mut writer = SectionWriter::new();
     let mut ids: Vec<u32> = Vec::new();
     let mut n_task_counts = None;
     for (field, dtype) in ARRAY_FIELDS {
-        let Some(a) = arrays.get(field.name()) else { continue };
+        let Some(a) = arrays.get(field.name()) else {
+            continue;
+        };
         if a.shape.len() > amf_bridge::wire::MAX_NDIM {
-            return Err(bad(ErrorCode::BadShape, field, format!("{} has {} dimensions; at most 3", field.name(), a.shape.len())).into());
+            return Err(bad(
+                ErrorCode::BadShape,
+                field,
+                format!(
+                    "{} has {} dimensions; at most 3",
+                    field.name(),
+                    a.shape.len()
+                ),
+            )
+            .into());
         }
         let bytes = wire_bytes(field, dtype, a)?;
         if matches!(field, FieldId::BlockTask | FieldId::TargetTasks) {
-            ids.extend(bytes.chunks_exact(4).map(|c| u32::from_le_bytes([c[0], c[1], c[2], c[3]])));
+            ids.extend(
+                bytes
+                    .chunks_exact(4)
+                    .map(|c| u32::from_le_bytes([c[0], c[1], c[2], c[3]])),
+            );
         }
         if field == FieldId::TaskCounts {
             n_task_counts = Some(a.shape.iter().product::<usize>() as u32);
         }
         writer.push_bytes(field, dtype, &a.shape, &bytes);
     }
-    let n_tasks = params.n_tasks.or(n_task_counts).unwrap_or_else(|| ids.iter().max().map_or(0, |m| m + 1));
+    let n_tasks = params
+        .n_tasks
+        .or(n_task_counts)
+        .unwrap_or_else(|| ids.iter().max().map_or(0, |m| m + 1));
     let mut header = params.header(1, n_tasks);
     header.payload_bytes = writer.payload_bytes();
     let (payload, sections, n_sections) = writer.finish();
     header.sections = sections;
     header.n_sections = n_sections;
-    Ok(rank_request_guarded(&header, bytemuck::cast_slice(&payload), config)?)
+    Ok(rank_request_guarded(
+        &header,
+        bytemuck::cast_slice(&payload),
+        config,
+    )?)
 }
 
 /// Writes `outcome` as pretty JSON to `output`.
 pub fn write_json(outcome: &RankOutcome, output: &Path) -> Result<(), OfflineError> {
     let text = serde_json::to_string_pretty(outcome).expect("outcomes always serialise");
-    std::fs::write(output, text + "\n").map_err(|source| OfflineError::Write { path: output.display().to_string(), source })
+    std::fs::write(output, text + "\n").map_err(|source| OfflineError::Write {
+        path: output.display().to_string(),
+        source,
+    })
 }

@@ -22,7 +22,11 @@ pub enum ServeError {
          with SIGBUS). Enlarge it (e.g. `docker run --shm-size=2g`, or `mount -o remount,size=2G {dir}`) \
          or lower limits.max_request_bytes in the config"
     )]
-    ShmTooSmall { dir: String, free_mib: u64, need_mib: u64 },
+    ShmTooSmall {
+        dir: String,
+        free_mib: u64,
+        need_mib: u64,
+    },
     #[error("cannot inspect {dir}: {detail}")]
     ShmUnreadable { dir: String, detail: String },
     #[error("iceoryx2: {0}")]
@@ -33,8 +37,10 @@ pub enum ServeError {
 
 /// Free bytes of the filesystem behind `dir`.
 fn free_bytes(dir: &Path) -> Result<u64, ServeError> {
-    let stat = nix::sys::statvfs::statvfs(dir)
-        .map_err(|e| ServeError::ShmUnreadable { dir: dir.display().to_string(), detail: e.to_string() })?;
+    let stat = nix::sys::statvfs::statvfs(dir).map_err(|e| ServeError::ShmUnreadable {
+        dir: dir.display().to_string(),
+        detail: e.to_string(),
+    })?;
     Ok(stat.blocks_available() as u64 * stat.fragment_size() as u64)
 }
 
@@ -60,7 +66,9 @@ pub fn serve(config: &Config) -> Result<(), ServeError> {
     let handler = HandlerConfig {
         limits: config.limits,
         defaults: config.defaults,
-        engine: crate::engine::EngineOptions { threads: config.engine.threads },
+        engine: crate::engine::EngineOptions {
+            threads: config.engine.threads,
+        },
     };
     let node = NodeBuilder::new()
         .signal_handling_mode(SignalHandlingMode::HandleTerminationRequests)
@@ -122,7 +130,6 @@ pub fn serve(config: &Config) -> Result<(), ServeError> {
             Err(e) => return Err(ServeError::Iceoryx(format!("waitset failed: {e:?}"))),
         }
     }
-    drop(on_event);
     tracing::info!(answered, "stopped");
     Ok(())
 }
@@ -153,7 +160,9 @@ fn serve_pending(ports: &SelectorPorts, handler: &HandlerConfig) -> u64 {
         match sent {
             Ok(()) => answered += 1,
             // The client may have died while we computed; nothing else to do.
-            Err(e) => tracing::warn!(request_id = header.request_id, error = %e, "could not send the response"),
+            Err(e) => {
+                tracing::warn!(request_id = header.request_id, error = %e, "could not send the response")
+            }
         }
     }
     if answered > 0 {

@@ -30,9 +30,17 @@ impl Selector {
             .expect("start amf-selector");
         let stdout = child.stdout.take().unwrap();
         let mut line = String::new();
-        BufReader::new(stdout).read_line(&mut line).expect("read ready line");
-        assert!(line.starts_with("ready"), "selector did not become ready: {line:?}");
-        Self { child, instance: instance.to_string() }
+        BufReader::new(stdout)
+            .read_line(&mut line)
+            .expect("read ready line");
+        assert!(
+            line.starts_with("ready"),
+            "selector did not become ready: {line:?}"
+        );
+        Self {
+            child,
+            instance: instance.to_string(),
+        }
     }
 
     fn signal(&self, signal: Signal) {
@@ -75,7 +83,11 @@ fn request(seed: u64, objective: Objective) -> RankRequest {
     let k = n_tasks * blocks_per_task;
     let r = k * rows_per_block;
     RankRequest {
-        conditioning: Some(OwnedMatrix::new((0..10 * d).map(|_| next()).collect(), 10, d)),
+        conditioning: Some(OwnedMatrix::new(
+            (0..10 * d).map(|_| next()).collect(),
+            10,
+            d,
+        )),
         targets: OwnedMatrix::new((0..n * d).map(|_| next()).collect(), n, d),
         target_weights: None,
         target_tasks: Some((0..n as u32).map(|i| i % n_tasks as u32).collect()),
@@ -84,17 +96,29 @@ fn request(seed: u64, objective: Objective) -> RankRequest {
         block_task: (0..k as u32).map(|b| b / blocks_per_task as u32).collect(),
         block_weight: Some((0..k).map(|_| next().abs() + 0.1).collect()),
         task_counts: Some(vec![0, 2, 1, 0, 5]),
-        params: RequestParams { objective, batch_size: 3, ..RequestParams::default() },
+        params: RequestParams {
+            objective,
+            batch_size: 3,
+            ..RequestParams::default()
+        },
     }
 }
 
 fn options() -> ClientOptions {
-    ClientOptions { timeout: Duration::from_secs(20), connect_timeout: Duration::from_secs(5), max_request_bytes: 1 << 20 }
+    ClientOptions {
+        timeout: Duration::from_secs(20),
+        connect_timeout: Duration::from_secs(5),
+        max_request_bytes: 1 << 20,
+    }
 }
 
 fn in_process(request: &RankRequest) -> amf_bridge::outcome::RankOutcome {
     let (header, payload) = request.encode(1);
-    let config = HandlerConfig { limits: Default::default(), defaults: Default::default(), engine: EngineOptions::default() };
+    let config = HandlerConfig {
+        limits: Default::default(),
+        defaults: Default::default(),
+        engine: EngineOptions::default(),
+    };
     rank_request(&header, bytemuck::cast_slice(&payload), &config).unwrap()
 }
 
@@ -134,7 +158,9 @@ fn bad_input_is_answered_with_the_field_and_the_next_request_succeeds() {
     let mut bad = request(2, Objective::Amf);
     bad.block_task[0] = 99;
     bad.params.n_tasks = Some(5);
-    assert!(matches!(client.rank(&bad), Err(ClientError::Rejected(e)) if e.field == FieldId::BlockTask));
+    assert!(
+        matches!(client.rank(&bad), Err(ClientError::Rejected(e)) if e.field == FieldId::BlockTask)
+    );
 
     // A client of another protocol version.
     let id = client.take_request_id();
@@ -145,7 +171,10 @@ fn bad_input_is_answered_with_the_field_and_the_next_request_succeeds() {
     assert_eq!(raw.header.request_id, id);
 
     let good = request(4, Objective::Amf);
-    assert_eq!(client.rank(&good).unwrap().ranking, in_process(&good).ranking);
+    assert_eq!(
+        client.rank(&good).unwrap().ranking,
+        in_process(&good).ranking
+    );
 }
 
 #[test]
@@ -172,10 +201,18 @@ fn several_clients_at_once_each_get_their_own_answers() {
 #[test]
 fn connecting_without_a_selector_fails_fast_with_advice() {
     let start = Instant::now();
-    let options = ClientOptions { connect_timeout: Duration::from_millis(200), ..options() };
-    let err = Client::connect(&unique("nobody"), options).err().expect("connected to nothing");
+    let options = ClientOptions {
+        connect_timeout: Duration::from_millis(200),
+        ..options()
+    };
+    let err = Client::connect(&unique("nobody"), options)
+        .err()
+        .expect("connected to nothing");
     assert!(start.elapsed() < Duration::from_secs(5));
-    assert!(err.to_string().contains("amf-selector serve --instance"), "{err}");
+    assert!(
+        err.to_string().contains("amf-selector serve --instance"),
+        "{err}"
+    );
 }
 
 #[test]
@@ -183,7 +220,9 @@ fn sigterm_stops_cleanly_and_a_killed_selector_can_be_replaced() {
     let instance = unique("lifecycle");
     let mut selector = Selector::start(&instance);
     selector.signal(Signal::SIGTERM);
-    let status = selector.wait(Duration::from_secs(10)).expect("selector ignored SIGTERM");
+    let status = selector
+        .wait(Duration::from_secs(10))
+        .expect("selector ignored SIGTERM");
     assert!(status.success(), "exit status {status:?}");
 
     let mut selector = Selector::start(&instance);
@@ -193,14 +232,20 @@ fn sigterm_stops_cleanly_and_a_killed_selector_can_be_replaced() {
     let selector = Selector::start(&instance);
     let mut client = Client::connect(&selector.instance, options()).unwrap();
     let request = request(9, Objective::Vtl);
-    assert_eq!(client.rank(&request).unwrap().picks, in_process(&request).picks);
+    assert_eq!(
+        client.rank(&request).unwrap().picks,
+        in_process(&request).picks
+    );
 }
 
 #[test]
 fn a_second_selector_on_the_same_instance_is_refused() {
     let instance = unique("twice");
     let _first = Selector::start(&instance);
-    let output = Command::new(env!("CARGO_BIN_EXE_amf-selector")).args(["serve", "--instance", &instance]).output().unwrap();
+    let output = Command::new(env!("CARGO_BIN_EXE_amf-selector"))
+        .args(["serve", "--instance", &instance])
+        .output()
+        .unwrap();
     assert!(!output.status.success());
     let stderr = String::from_utf8_lossy(&output.stderr);
     assert!(stderr.contains("another selector"), "{stderr}");

@@ -1,0 +1,120 @@
+//! The linear kernel of DESIGN.md §3 as explicit features.
+//!
+//! k(x, x') = σ_p²·φ(x)ᵀφ(x')/κ is the inner product of ψ(x) = sqrt(σ_p²/κ)·φ(x), so the engine
+//! never evaluates k: it scales each f32 row once, on the fly, as it converts it to f64 for the
+//! factorisation it feeds. κ is the mean squared norm of the target rows when `normalize` is on,
+//! which makes scores invariant to the overall scale of the embeddings (gradient embeddings
+//! change scale by orders of magnitude during fine-tuning).
+
+use std::ops::Range;
+
+use amf_bridge::view::{MatrixView, RankParams};
+
+use super::dense::ColMat;
+use super::error::EngineError;
+
+/// sqrt(σ_p²/κ): the factor that turns an embedding φ into kernel features ψ.
+pub(crate) fn feature_scale(
+    params: &RankParams,
+    targets: MatrixView<'_, f32>,
+) -> Result<f64, EngineError> {
+    let kappa = if params.normalize {
+        mean_squared_norm(targets)
+    } else {
+        1.0
+    };
+    if !(kappa > 0.0 && kappa.is_finite()) {
+        return Err(EngineError::invalid(
+            "targets",
+            "cannot normalize: mean squared norm of target rows is 0",
+        ));
+    }
+    let scale = (params.prior_var / kappa).sqrt();
+    if !(scale > 0.0 && scale.is_finite()) {
+        return Err(EngineError::numerical(
+            "prior_var",
+            format!(
+                "kernel scale sqrt(prior_var/kappa) = sqrt({}/{kappa}) is not a positive finite number",
+                params.prior_var
+            ),
+        ));
+    }
+    Ok(scale)
+}
+
+/// κ = mean over rows of ‖φ‖², accumulated in f64 (f32 squares of large values overflow).
+fn mean_squared_norm(rows: MatrixView<'_, f32>) -> f64 {
+    if rows.rows == 0 {
+        return 0.0;
+    }
+    let total: f64 = rows
+        .data
+        .iter()
+        .map(|&x| {
+            let x = f64::from(x);
+            x * x
+        })
+        .sum();
+    total / rows.rows as f64
+}
+
+/// Writes ψ of rows `rows` of `src` into the leading `rows.len()` columns of `dst` (`d × ≥ len`).
+pub(crate) fn load_columns(
+    src: MatrixView<'_, f32>,
+    rows: Range<usize>,
+    scale: f64,
+    dst: &mut ColMat,
+) {
+    for (j, r) in rows.enumerate() {
+        for (o, &x) in dst.col_mut(j).iter_mut().zip(src.row(r)) {
+            *o = scale * f64::from(x);
+        }
+    }
+}
+
+/// Like [`load_columns`], with column `j` also multiplied by sqrt(weights[rows.start + j]), so
+/// that `X Xᵀ` is the weighted second moment Σ ω ψ ψᵀ.
+pub(crate) fn load_weighted_columns(
+    src: MatrixView<'_, f32>,
+    rows: Range<usize>,
+    scale: f64,
+    weights: &[f64],
+    dst: &mut ColMat,
+) {
+    for (j, r) in rows.enumerate() {
+        let s = scale * weights[r].sqrt();
+        for (o, &x) in dst.col_mut(j).iter_mut().zip(src.row(r)) {
+            *o = s * f64::from(x);
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn normalised_scale_divides_by_mean_squared_norm() {
+        let data = [3.0f32, 4.0, 0.0, 0.0];
+        let targets = MatrixView::new(&data, 2, 2).unwrap();
+        let params = RankParams {
+            prior_var: 2.0,
+            ..RankParams::default()
+        };
+        // κ = (25 + 0)/2 = 12.5, scale = sqrt(2/12.5) = 0.4
+        assert!((feature_scale(&params, targets).unwrap() - 0.4).abs() < 1e-15);
+        let raw = RankParams {
+            normalize: false,
+            ..params
+        };
+        assert!((feature_scale(&raw, targets).unwrap() - 2f64.sqrt()).abs() < 1e-15);
+    }
+
+    #[test]
+    fn zero_targets_cannot_be_normalised() {
+        let data = [0.0f32; 6];
+        let targets = MatrixView::new(&data, 3, 2).unwrap();
+        let err = feature_scale(&RankParams::default(), targets).unwrap_err();
+        assert_eq!(err.field, "targets");
+    }
+}

@@ -1,0 +1,242 @@
+//! The request in the shape the engine computes with.
+//!
+//! Validation (in amf-bridge) has already checked the wire invariants; this module re-checks
+//! the few that would otherwise turn into an out-of-bounds panic (cheap, O(N + R + K)), and
+//! derives what every objective needs: block row ranges, the blocks of each task, normalised
+//! target weights ω, the kernel feature scale and the parallelism to use.
+
+use std::ops::Range;
+
+use amf_bridge::view::{MatrixView, RankRequestView};
+use faer::Par;
+
+use super::error::EngineError;
+use super::kernel;
+use super::EngineOptions;
+
+/// A request prepared for computation.
+pub(crate) struct Problem<'a> {
+    pub req: RankRequestView<'a>,
+    /// Embedding dimension d.
+    pub dim: usize,
+    /// sqrt(σ_p²/κ) (see [`kernel`]).
+    pub scale: f64,
+    /// Demonstration noise ρ².
+    pub noise: f64,
+    /// ω, normalised to sum to 1.
+    pub target_weights: Vec<f64>,
+    /// Candidate rows of each block.
+    pub blocks: Vec<Range<usize>>,
+    /// w_b (1 when the request has none).
+    pub block_weights: Vec<f64>,
+    /// Blocks of each task `0..n_tasks`, in block order.
+    pub task_blocks: Vec<Vec<usize>>,
+    /// Worker threads for the chunked target passes.
+    pub threads: usize,
+    /// Parallelism for the large d×d factorisations and triangular solves.
+    pub big_par: Par,
+}
+
+impl<'a> Problem<'a> {
+    pub(crate) fn new(
+        req: &RankRequestView<'a>,
+        opts: &EngineOptions,
+    ) -> Result<Self, EngineError> {
+        let req = *req;
+        let dim = req.dim();
+        check_matrix("targets", req.targets, dim)?;
+        check_matrix("conditioning", req.conditioning, dim)?;
+        check_matrix("candidates", req.candidates, dim)?;
+        if req.targets.rows == 0 {
+            return Err(EngineError::invalid(
+                "targets",
+                "at least one target row is required",
+            ));
+        }
+        let n_tasks = req.params.n_tasks as usize;
+        let n_targets = req.targets.rows;
+        let n_blocks = req.n_blocks();
+
+        let target_weights = normalised_target_weights(req.target_weights, n_targets)?;
+        if let Some(tasks) = req.target_tasks {
+            check_len("target_tasks", tasks.len(), n_targets)?;
+            check_ids("target_tasks", tasks, n_tasks)?;
+        }
+        if let Some(counts) = req.task_counts {
+            check_len("task_counts", counts.len(), n_tasks)?;
+        }
+        check_ids("block_task", req.block_task, n_tasks)?;
+        let block_weights = match req.block_weight {
+            Some(w) => {
+                check_len("block_weight", w.len(), n_blocks)?;
+                w.iter().map(|&x| f64::from(x)).collect()
+            }
+            None => vec![1.0; n_blocks],
+        };
+        let blocks = block_ranges(req.candidate_block, req.candidates.rows, n_blocks)?;
+        let mut task_blocks = vec![Vec::new(); n_tasks];
+        for (b, &t) in req.block_task.iter().enumerate() {
+            task_blocks[t as usize].push(b);
+        }
+
+        let scale = kernel::feature_scale(&req.params, req.targets)?;
+        let threads = opts.threads.max(1);
+        // Below d ≈ 128 a d×d factorisation takes microseconds; splitting it costs more.
+        let big_par = if threads > 1 && dim >= 128 {
+            Par::rayon(threads)
+        } else {
+            Par::Seq
+        };
+        Ok(Self {
+            req,
+            dim,
+            scale,
+            noise: req.params.noise_var,
+            target_weights,
+            blocks,
+            block_weights,
+            task_blocks,
+            threads,
+            big_par,
+        })
+    }
+
+    /// Tasks with at least one block, ascending: the tasks that are ranked and can be picked.
+    pub(crate) fn ranked_tasks(&self) -> Vec<u32> {
+        (0..self.task_blocks.len())
+            .filter(|&t| !self.task_blocks[t].is_empty())
+            .map(|t| t as u32)
+            .collect()
+    }
+
+    /// The block whose rows join the conditioning when `task` is picked: the highest weight,
+    /// ties to the first.
+    pub(crate) fn pick_block(&self, task: u32) -> Option<usize> {
+        let mut best: Option<usize> = None;
+        for &b in self.task_blocks.get(task as usize)? {
+            if best.is_none_or(|a| self.block_weights[b] > self.block_weights[a]) {
+                best = Some(b);
+            }
+        }
+        best
+    }
+}
+
+fn check_matrix(
+    field: &'static str,
+    m: MatrixView<'_, f32>,
+    dim: usize,
+) -> Result<(), EngineError> {
+    if m.rows.checked_mul(m.cols) != Some(m.data.len()) {
+        return Err(EngineError::invalid(
+            field,
+            format!("{} values for a {}×{} matrix", m.data.len(), m.rows, m.cols),
+        ));
+    }
+    if m.rows > 0 && m.cols != dim {
+        return Err(EngineError::invalid(
+            field,
+            format!("{} columns, the targets have {dim}", m.cols),
+        ));
+    }
+    Ok(())
+}
+
+fn check_len(field: &'static str, len: usize, expected: usize) -> Result<(), EngineError> {
+    if len == expected {
+        Ok(())
+    } else {
+        Err(EngineError::invalid(
+            field,
+            format!("length {len}, expected {expected}"),
+        ))
+    }
+}
+
+fn check_ids(field: &'static str, ids: &[u32], n_tasks: usize) -> Result<(), EngineError> {
+    match ids.iter().find(|&&t| t as usize >= n_tasks) {
+        Some(t) => Err(EngineError::invalid(
+            field,
+            format!("task id {t} is not below n_tasks = {n_tasks}"),
+        )),
+        None => Ok(()),
+    }
+}
+
+/// ω normalised to sum 1; uniform when absent.
+fn normalised_target_weights(
+    weights: Option<&[f32]>,
+    n_targets: usize,
+) -> Result<Vec<f64>, EngineError> {
+    let Some(w) = weights else {
+        return Ok(vec![1.0 / n_targets as f64; n_targets]);
+    };
+    check_len("target_weights", w.len(), n_targets)?;
+    let total: f64 = w.iter().map(|&x| f64::from(x)).sum();
+    if !(total > 0.0 && total.is_finite()) {
+        return Err(EngineError::invalid(
+            "target_weights",
+            "target weights sum to 0: at least one must be positive",
+        ));
+    }
+    Ok(w.iter().map(|&x| f64::from(x) / total).collect())
+}
+
+/// Row range of each block from the non-decreasing `candidate_block`.
+fn block_ranges(
+    candidate_block: &[u32],
+    n_rows: usize,
+    n_blocks: usize,
+) -> Result<Vec<Range<usize>>, EngineError> {
+    check_len("candidate_block", candidate_block.len(), n_rows)?;
+    let mut ranges = Vec::with_capacity(n_blocks);
+    let mut start = 0;
+    for b in 0..n_blocks {
+        let mut end = start;
+        while end < n_rows && candidate_block[end] as usize == b {
+            end += 1;
+        }
+        if end == start {
+            return Err(EngineError::invalid(
+                "candidate_block",
+                format!("block {b} has no rows (or candidate_block is not non-decreasing)"),
+            ));
+        }
+        ranges.push(start..end);
+        start = end;
+    }
+    if start != n_rows {
+        return Err(EngineError::invalid(
+            "candidate_block",
+            format!(
+                "row {start} has block {} but there are {n_blocks} blocks (or the ids are not non-decreasing)",
+                candidate_block[start]
+            ),
+        ));
+    }
+    Ok(ranges)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn block_ranges_follow_candidate_block() {
+        let r = block_ranges(&[0, 0, 1, 2, 2, 2], 6, 3).unwrap();
+        assert_eq!(r, vec![0..2, 2..3, 3..6]);
+        assert!(block_ranges(&[0, 2, 2], 3, 3).is_err());
+        assert!(block_ranges(&[0, 1, 0], 3, 2).is_err());
+        assert!(block_ranges(&[0, 0], 2, 0).is_err());
+        assert_eq!(block_ranges(&[], 0, 0).unwrap(), vec![]);
+    }
+
+    #[test]
+    fn weights_are_normalised_or_rejected() {
+        let w = normalised_target_weights(Some(&[1.0, 3.0]), 2).unwrap();
+        assert_eq!(w, vec![0.25, 0.75]);
+        assert_eq!(normalised_target_weights(None, 4).unwrap(), vec![0.25; 4]);
+        let e = normalised_target_weights(Some(&[0.0, 0.0]), 2).unwrap_err();
+        assert_eq!(e.field, "target_weights");
+    }
+}

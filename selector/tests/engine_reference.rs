@@ -1,0 +1,1173 @@
+//! The engine against an independent brute-force reference.
+//!
+//! The reference is written from DESIGN.md §3 alone, in *function space*, with plain `Vec<f64>`
+//! and a naive Cholesky: it builds the kernel matrix k = σ_p²/κ·φᵀφ' over conditioning ∪
+//! candidates ∪ targets explicitly and computes v(x) = k(x,x) − k_xS (K_SS + ρ²I)⁻¹ k_Sx for
+//! every conditioning set S it needs, re-running the greedy loop itself. The engine works in
+//! weight space with faer; agreement of the two is the evidence that the engine is right.
+
+use amf_bridge::outcome::{ComputeMode, RankOutcome};
+use amf_bridge::view::{MatrixView, Objective, RankParams, RankRequestView};
+use amf_selector::engine::{rank, EngineErrorKind, EngineOptions};
+
+// ---------------------------------------------------------------------------------------------
+// Test data generation
+// ---------------------------------------------------------------------------------------------
+
+/// SplitMix64, written here from its published definition (used for data and for checking the
+/// engine's `uniform` draws).
+struct SplitMix(u64);
+
+impl SplitMix {
+    fn next(&mut self) -> u64 {
+        self.0 = self.0.wrapping_add(0x9E3779B97F4A7C15);
+        let mut z = self.0;
+        z = (z ^ (z >> 30)).wrapping_mul(0xBF58476D1CE4E5B9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94D049BB133111EB);
+        z ^ (z >> 31)
+    }
+    fn unif(&mut self) -> f64 {
+        (self.next() >> 11) as f64 / (1u64 << 53) as f64
+    }
+    fn normal(&mut self) -> f64 {
+        let u = self.unif().max(1e-300);
+        let v = self.unif();
+        (-2.0 * u.ln()).sqrt() * (std::f64::consts::TAU * v).cos()
+    }
+    fn below(&mut self, n: usize) -> usize {
+        ((self.next() as u128 * n as u128) >> 64) as usize
+    }
+    fn chance(&mut self, p: f64) -> bool {
+        self.unif() < p
+    }
+}
+
+/// An owned request; `view()` borrows it the way the bridge would.
+#[derive(Clone, Debug)]
+struct Req {
+    d: usize,
+    cond: Vec<f32>,
+    targets: Vec<f32>,
+    target_weights: Option<Vec<f32>>,
+    target_tasks: Option<Vec<u32>>,
+    cands: Vec<f32>,
+    cand_block: Vec<u32>,
+    block_task: Vec<u32>,
+    block_weight: Option<Vec<f32>>,
+    task_counts: Option<Vec<u32>>,
+    params: RankParams,
+}
+
+impl Req {
+    fn n_cond(&self) -> usize {
+        self.cond.len() / self.d
+    }
+    fn n_targets(&self) -> usize {
+        self.targets.len() / self.d
+    }
+    fn n_cands(&self) -> usize {
+        self.cands.len() / self.d
+    }
+    fn view(&self) -> RankRequestView<'_> {
+        RankRequestView {
+            params: self.params,
+            conditioning: MatrixView::new(&self.cond, self.n_cond(), self.d).unwrap(),
+            targets: MatrixView::new(&self.targets, self.n_targets(), self.d).unwrap(),
+            target_weights: self.target_weights.as_deref(),
+            target_tasks: self.target_tasks.as_deref(),
+            candidates: MatrixView::new(&self.cands, self.n_cands(), self.d).unwrap(),
+            candidate_block: &self.cand_block,
+            block_task: &self.block_task,
+            block_weight: self.block_weight.as_deref(),
+            task_counts: self.task_counts.as_deref(),
+        }
+    }
+    /// Appends a block of rows for `task` with weight `weight` (1 when `None`), keeping
+    /// `block_weight` absent as long as every weight is the default.
+    fn push_block(&mut self, task: u32, rows: &[Vec<f64>], weight: Option<f32>) {
+        let b = self.block_task.len();
+        for r in rows {
+            self.cands.extend(r.iter().map(|&x| x as f32));
+            self.cand_block.push(b as u32);
+        }
+        self.block_task.push(task);
+        if self.block_weight.is_none() && weight.is_some() {
+            self.block_weight = Some(vec![1.0; b]);
+        }
+        if let Some(w) = self.block_weight.as_mut() {
+            w.push(weight.unwrap_or(1.0));
+        }
+    }
+    fn empty(d: usize, params: RankParams) -> Self {
+        Req {
+            d,
+            cond: vec![],
+            targets: vec![],
+            target_weights: None,
+            target_tasks: None,
+            cands: vec![],
+            cand_block: vec![],
+            block_task: vec![],
+            block_weight: None,
+            task_counts: None,
+            params,
+        }
+    }
+    fn scaled(&self, s: f32) -> Self {
+        let mut r = self.clone();
+        for v in [&mut r.cond, &mut r.targets, &mut r.cands] {
+            v.iter_mut().for_each(|x| *x *= s);
+        }
+        r
+    }
+}
+
+fn jitter(rng: &mut SplitMix, center: &[f64], sd: f64) -> Vec<f64> {
+    center.iter().map(|c| c + sd * rng.normal()).collect()
+}
+
+/// A random request: tasks with their own centre, targets and blocks scattered around it,
+/// interleaved block order, some tasks without blocks, weights with zeros.
+fn random_request(
+    rng: &mut SplitMix,
+    d: usize,
+    n_cond: usize,
+    objective: Objective,
+    normalize: bool,
+    batch: u32,
+) -> Req {
+    let n_ranked = 2 + rng.below(4);
+    let n_tasks = n_ranked + rng.below(2);
+    // which task ids get blocks
+    let mut ids: Vec<u32> = (0..n_tasks as u32).collect();
+    for i in (1..ids.len()).rev() {
+        ids.swap(i, rng.below(i + 1));
+    }
+    let ranked: Vec<u32> = ids[..n_ranked].to_vec();
+    let centers: Vec<Vec<f64>> = (0..n_tasks)
+        .map(|_| (0..d).map(|_| rng.normal()).collect())
+        .collect();
+    let params = RankParams {
+        objective,
+        noise_var: [0.1, 0.01, 1.0][rng.below(3)],
+        prior_var: [1.0, 2.5][rng.below(2)],
+        normalize,
+        batch_size: batch,
+        seed: rng.next(),
+        n_tasks: n_tasks as u32,
+    };
+    let mut req = Req::empty(d, params);
+    let n_targets = 5 + rng.below(36);
+    let mut tasks = Vec::new();
+    for _ in 0..n_targets {
+        let t = rng.below(n_tasks);
+        tasks.push(t as u32);
+        req.targets
+            .extend(jitter(rng, &centers[t], 0.7).iter().map(|&x| x as f32));
+    }
+    if rng.chance(0.8) {
+        req.target_tasks = Some(tasks);
+    }
+    if rng.chance(0.6) {
+        let mut w: Vec<f32> = (0..n_targets)
+            .map(|_| {
+                if rng.chance(0.2) {
+                    0.0
+                } else {
+                    rng.unif() as f32
+                }
+            })
+            .collect();
+        w[rng.below(n_targets)] = 0.5;
+        req.target_weights = Some(w);
+    }
+    for _ in 0..n_cond {
+        let t = rng.below(n_tasks);
+        req.cond
+            .extend(jitter(rng, &centers[t], 0.7).iter().map(|&x| x as f32));
+    }
+    // blocks: each ranked task 1..=3 blocks of 1..=6 rows, order shuffled
+    let mut owners: Vec<u32> = Vec::new();
+    for &t in &ranked {
+        for _ in 0..1 + rng.below(3) {
+            owners.push(t);
+        }
+    }
+    for i in (1..owners.len()).rev() {
+        owners.swap(i, rng.below(i + 1));
+    }
+    let weighted = rng.chance(0.6);
+    let zero_task = if rng.chance(0.3) {
+        Some(ranked[rng.below(n_ranked)])
+    } else {
+        None
+    };
+    for &t in &owners {
+        let m = 1 + rng.below(6);
+        let rows: Vec<Vec<f64>> = (0..m)
+            .map(|_| jitter(rng, &centers[t as usize], 0.7))
+            .collect();
+        let w = weighted.then(|| {
+            if Some(t) == zero_task || rng.chance(0.2) {
+                0.0
+            } else {
+                (0.1 + rng.unif()) as f32
+            }
+        });
+        req.push_block(t, &rows, w);
+    }
+    if rng.chance(0.7) {
+        req.task_counts = Some((0..n_tasks).map(|_| rng.below(5) as u32).collect());
+    }
+    req
+}
+
+// ---------------------------------------------------------------------------------------------
+// The reference
+// ---------------------------------------------------------------------------------------------
+
+/// Naive in-place lower Cholesky of a row-major n×n matrix; false if not positive definite.
+fn naive_cholesky(a: &mut [f64], n: usize) -> bool {
+    for j in 0..n {
+        let mut s = a[j * n + j];
+        for k in 0..j {
+            s -= a[j * n + k] * a[j * n + k];
+        }
+        if s <= 0.0 {
+            return false;
+        }
+        let l = s.sqrt();
+        a[j * n + j] = l;
+        for i in j + 1..n {
+            let mut s = a[i * n + j];
+            for k in 0..j {
+                s -= a[i * n + k] * a[j * n + k];
+            }
+            a[i * n + j] = s / l;
+        }
+        for i in 0..j {
+            a[i * n + j] = 0.0;
+        }
+    }
+    true
+}
+
+/// Function-space GP over all rows of a request: indices 0..n_D conditioning, then candidates,
+/// then targets.
+struct Reference {
+    kernel: Vec<f64>,
+    n_all: usize,
+    n_cond: usize,
+    n_cands: usize,
+    noise: f64,
+    omega: Vec<f64>,
+    blocks: Vec<Vec<usize>>,
+    block_task: Vec<u32>,
+    block_weight: Vec<f64>,
+    n_tasks: usize,
+}
+
+impl Reference {
+    fn new(req: &Req) -> Self {
+        let d = req.d;
+        let to_rows = |v: &[f32]| -> Vec<Vec<f64>> {
+            v.chunks(d)
+                .map(|r| r.iter().map(|&x| x as f64).collect())
+                .collect()
+        };
+        let cond = to_rows(&req.cond);
+        let cands = to_rows(&req.cands);
+        let targets = to_rows(&req.targets);
+        let dot = |a: &[f64], b: &[f64]| a.iter().zip(b).map(|(x, y)| x * y).sum::<f64>();
+        let kappa = if req.params.normalize {
+            targets.iter().map(|t| dot(t, t)).sum::<f64>() / targets.len() as f64
+        } else {
+            1.0
+        };
+        let c = req.params.prior_var / kappa;
+        let all: Vec<&Vec<f64>> = cond.iter().chain(&cands).chain(&targets).collect();
+        let n_all = all.len();
+        let mut kernel = vec![0.0; n_all * n_all];
+        for i in 0..n_all {
+            for j in 0..=i {
+                let k = c * dot(all[i], all[j]);
+                kernel[i * n_all + j] = k;
+                kernel[j * n_all + i] = k;
+            }
+        }
+        let n_t = targets.len();
+        let omega = match &req.target_weights {
+            None => vec![1.0 / n_t as f64; n_t],
+            Some(w) => {
+                let s: f64 = w.iter().map(|&x| x as f64).sum();
+                w.iter().map(|&x| x as f64 / s).collect()
+            }
+        };
+        let n_blocks = req.block_task.len();
+        let mut blocks = vec![Vec::new(); n_blocks];
+        for (r, &b) in req.cand_block.iter().enumerate() {
+            blocks[b as usize].push(cond.len() + r);
+        }
+        Reference {
+            kernel,
+            n_all,
+            n_cond: cond.len(),
+            n_cands: cands.len(),
+            noise: req.params.noise_var,
+            omega,
+            blocks,
+            block_task: req.block_task.clone(),
+            block_weight: match &req.block_weight {
+                None => vec![1.0; n_blocks],
+                Some(w) => w.iter().map(|&x| x as f64).collect(),
+            },
+            n_tasks: req.params.n_tasks as usize,
+        }
+    }
+
+    fn k(&self, i: usize, j: usize) -> f64 {
+        self.kernel[i * self.n_all + j]
+    }
+
+    fn targets(&self) -> Vec<usize> {
+        (self.n_cond + self.n_cands..self.n_all).collect()
+    }
+
+    /// v(q) = k_qq − k_qS (K_SS + ρ²I)⁻¹ k_Sq for every q, clamped at 0.
+    fn variances(&self, s: &[usize], queries: &[usize]) -> Vec<f64> {
+        let n = s.len();
+        let mut a = vec![0.0; n * n];
+        for i in 0..n {
+            for j in 0..n {
+                a[i * n + j] = self.k(s[i], s[j]) + if i == j { self.noise } else { 0.0 };
+            }
+        }
+        assert!(naive_cholesky(&mut a, n), "reference Cholesky failed");
+        queries
+            .iter()
+            .map(|&q| {
+                // forward substitution L α = k_Sq
+                let mut alpha = vec![0.0; n];
+                for i in 0..n {
+                    let mut x = self.k(s[i], q);
+                    for k in 0..i {
+                        x -= a[i * n + k] * alpha[k];
+                    }
+                    alpha[i] = x / a[i * n + i];
+                }
+                (self.k(q, q) - alpha.iter().map(|x| x * x).sum::<f64>()).max(0.0)
+            })
+            .collect()
+    }
+
+    fn block_gains(&self, objective: Objective, s: &[usize]) -> Vec<f64> {
+        let targets = self.targets();
+        let v = self.variances(s, &targets);
+        self.blocks
+            .iter()
+            .map(|rows| match objective {
+                Objective::Uncertainty => {
+                    self.variances(s, rows).iter().sum::<f64>() / rows.len() as f64
+                }
+                _ => {
+                    let mut sb = s.to_vec();
+                    sb.extend(rows);
+                    let vb = self.variances(&sb, &targets);
+                    (0..targets.len())
+                        .map(|a| {
+                            let g = if objective == Objective::Amf {
+                                0.5 * ((v[a] + self.noise) / (vb[a] + self.noise)).ln()
+                            } else {
+                                v[a] - vb[a]
+                            };
+                            self.omega[a] * g
+                        })
+                        .sum()
+                }
+            })
+            .collect()
+    }
+
+    /// (task, score) of the tasks that have blocks, ascending id.
+    fn task_scores(&self, gains: &[f64]) -> Vec<(u32, f64)> {
+        (0..self.n_tasks as u32)
+            .filter_map(|t| {
+                let bs: Vec<usize> = (0..gains.len())
+                    .filter(|&b| self.block_task[b] == t)
+                    .collect();
+                if bs.is_empty() {
+                    return None;
+                }
+                let w: f64 = bs.iter().map(|&b| self.block_weight[b]).sum();
+                let score = if w > 0.0 {
+                    bs.iter()
+                        .map(|&b| self.block_weight[b] * gains[b])
+                        .sum::<f64>()
+                        / w
+                } else {
+                    bs.iter().map(|&b| gains[b]).sum::<f64>() / bs.len() as f64
+                };
+                Some((t, score))
+            })
+            .collect()
+    }
+
+    /// Rows of the block observed when `task` is picked: highest weight, ties to the first.
+    fn pick_rows(&self, task: u32) -> Vec<usize> {
+        let mut best: Option<usize> = None;
+        for b in 0..self.blocks.len() {
+            if self.block_task[b] == task
+                && best.is_none_or(|a| self.block_weight[b] > self.block_weight[a])
+            {
+                best = Some(b);
+            }
+        }
+        self.blocks[best.unwrap()].clone()
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// Comparison
+// ---------------------------------------------------------------------------------------------
+
+thread_local! {
+    /// Largest relative engine/reference difference seen by this test thread (scores above 1e-9).
+    static WORST: std::cell::Cell<f64> = const { std::cell::Cell::new(0.0) };
+}
+
+fn close(engine: f64, reference: f64) -> bool {
+    let e = (engine - reference).abs();
+    if reference.abs() > 1e-9 {
+        WORST.with(|w| w.set(w.get().max(e / reference.abs())));
+    }
+    e <= 1e-9 || e <= 1e-6 * reference.abs()
+}
+
+fn report_worst(test: &str) {
+    println!(
+        "{test}: worst relative difference to the reference {:.2e}",
+        WORST.with(|w| w.get())
+    );
+}
+
+/// Reference scores this close are a tie: either order is accepted.
+fn tied(a: f64, b: f64) -> bool {
+    (a - b).abs() <= 1e-9 * a.abs().max(b.abs()) + 1e-15
+}
+
+fn run(req: &Req) -> RankOutcome {
+    let out = rank(&req.view(), &EngineOptions::default())
+        .unwrap_or_else(|e| panic!("engine failed: {e}\n{req:?}"));
+    assert_eq!(out.mode, ComputeMode::Exact);
+    assert!(out.timings.compute_us >= 0.0);
+    out
+}
+
+/// The engine's own ranking must be sorted by its scores, ties to the smaller id.
+fn assert_sorted(out: &RankOutcome, label: &str) {
+    for w in out.ranking.windows(2) {
+        let ok = w[0].score > w[1].score || (w[0].score == w[1].score && w[0].task < w[1].task);
+        assert!(ok, "{label}: ranking not sorted: {:?}", out.ranking);
+    }
+}
+
+/// Compares the engine's ranking and picks with the reference's greedy loop. At each step the
+/// reference follows the engine's pick after checking it is (within ties) the reference's best.
+fn check_against_reference(req: &Req, label: &str) {
+    let out = run(req);
+    assert_sorted(&out, label);
+    let r = Reference::new(req);
+    let objective = req.params.objective;
+    let batch = req.params.batch_size as usize;
+    assert_eq!(out.picks.len(), batch, "{label}: number of picks");
+
+    let ranked: Vec<u32> = (0..r.n_tasks as u32)
+        .filter(|t| r.block_task.contains(t))
+        .collect();
+    let mut engine_tasks: Vec<u32> = out.ranking.iter().map(|t| t.task).collect();
+    engine_tasks.sort_unstable();
+    assert_eq!(engine_tasks, ranked, "{label}: ranked task set");
+
+    match objective {
+        Objective::Amf | Objective::Vtl | Objective::Uncertainty => {
+            let mut s: Vec<usize> = (0..r.n_cond).collect();
+            for (step, &pick) in out.picks.iter().enumerate() {
+                let scores = r.task_scores(&r.block_gains(objective, &s));
+                let score_of = |t: u32| scores.iter().find(|x| x.0 == t).unwrap().1;
+                if step == 0 {
+                    for e in &out.ranking {
+                        let rs = score_of(e.task);
+                        assert!(
+                            close(e.score, rs),
+                            "{label}: task {} score {} vs reference {rs}",
+                            e.task,
+                            e.score
+                        );
+                    }
+                    for w in out.ranking.windows(2) {
+                        let (a, b) = (score_of(w[0].task), score_of(w[1].task));
+                        assert!(
+                            a >= b || tied(a, b),
+                            "{label}: order {} ({a}) before {} ({b})",
+                            w[0].task,
+                            w[1].task
+                        );
+                    }
+                }
+                let best = scores.iter().map(|x| x.1).fold(f64::NEG_INFINITY, f64::max);
+                let mine = score_of(pick);
+                assert!(
+                    mine >= best || tied(mine, best),
+                    "{label}: step {step} picked {pick} ({mine}), reference best {best}: {scores:?}"
+                );
+                s.extend(r.pick_rows(pick));
+            }
+        }
+        Objective::Uniform => {
+            assert!(out.ranking.iter().all(|t| t.score == 0.0));
+            assert_eq!(
+                out.ranking.iter().map(|t| t.task).collect::<Vec<_>>(),
+                ranked
+            );
+            let mut g = SplitMix(req.params.seed);
+            let expect: Vec<u32> = (0..batch)
+                .map(|_| ranked[((g.next() as u128 * ranked.len() as u128) >> 64) as usize])
+                .collect();
+            assert_eq!(out.picks, expect, "{label}: uniform picks");
+        }
+        Objective::Rebalance => {
+            let mut counts: Vec<(u32, i64)> = ranked
+                .iter()
+                .map(|&t| {
+                    (
+                        t,
+                        req.task_counts.as_ref().map_or(0, |c| c[t as usize] as i64),
+                    )
+                })
+                .collect();
+            let mut by_score = counts.clone();
+            by_score.sort_by(|a, b| a.1.cmp(&b.1).then(a.0.cmp(&b.0)));
+            let ranking: Vec<(u32, f64)> = out.ranking.iter().map(|t| (t.task, t.score)).collect();
+            let expect: Vec<(u32, f64)> = by_score.iter().map(|&(t, c)| (t, -(c as f64))).collect();
+            assert_eq!(ranking, expect, "{label}: rebalance ranking");
+            let mut picks = Vec::new();
+            for _ in 0..batch {
+                let mut i = 0;
+                for j in 1..counts.len() {
+                    if counts[j].1 < counts[i].1 {
+                        i = j;
+                    }
+                }
+                picks.push(counts[i].0);
+                counts[i].1 += 1;
+            }
+            assert_eq!(out.picks, picks, "{label}: rebalance picks");
+        }
+    }
+    check_diagnostics(req, &out, &r, label);
+}
+
+fn check_diagnostics(req: &Req, out: &RankOutcome, r: &Reference, label: &str) {
+    let n_tasks = req.params.n_tasks as usize;
+    assert_eq!(out.diagnostics.len(), n_tasks);
+    let v = r.variances(&(0..r.n_cond).collect::<Vec<_>>(), &r.targets());
+    for (t, diag) in out.diagnostics.iter().enumerate() {
+        assert_eq!(diag.task, t as u32);
+        assert!(diag.effective_sample_size.is_nan());
+        let rows: Vec<usize> = match &req.target_tasks {
+            Some(tt) => (0..tt.len()).filter(|&a| tt[a] == t as u32).collect(),
+            None => vec![],
+        };
+        assert_eq!(diag.n_targets as usize, rows.len(), "{label}: n_targets");
+        if rows.is_empty() {
+            assert!(
+                diag.mean_posterior_variance.is_nan(),
+                "{label}: diag of task {t}"
+            );
+        } else {
+            let mean = rows.iter().map(|&a| v[a]).sum::<f64>() / rows.len() as f64;
+            assert!(
+                close(diag.mean_posterior_variance, mean),
+                "{label}: task {t} mean variance {} vs {mean}",
+                diag.mean_posterior_variance
+            );
+        }
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// Tests
+// ---------------------------------------------------------------------------------------------
+
+/// Random requests over d ∈ {1,3,17,64}, n_D ∈ {0, small, > d}, every objective, B ∈ {1,3,5},
+/// normalize on and off, weights with zeros: scores, ranking, picks and diagnostics match the
+/// reference.
+#[test]
+fn random_requests_match_dense_reference() {
+    let mut rng = SplitMix(20_251_201);
+    let mut cases = 0;
+    for d in [1usize, 3, 17, 64] {
+        for n_d_kind in 0..3 {
+            for objective in Objective::ALL {
+                for rep in 0..2 {
+                    let n_d = match n_d_kind {
+                        0 => 0,
+                        1 => 1 + rng.below(5),
+                        _ => d + 1 + rng.below(10),
+                    };
+                    let normalize = rep == 0;
+                    let batch = [1, 3, 5][(cases / 2) % 3];
+                    let req = random_request(&mut rng, d, n_d, objective, normalize, batch);
+                    let label = format!(
+                        "case {cases}: d={d} n_D={n_d} {} normalize={normalize} B={batch}",
+                        objective.name()
+                    );
+                    check_against_reference(&req, &label);
+                    cases += 1;
+                }
+            }
+        }
+    }
+    assert_eq!(cases, 120);
+    report_worst("random requests");
+}
+
+/// A base request for the adversarial cases: 3 tasks with 2 blocks each in d = 6.
+fn base_request(rng: &mut SplitMix, objective: Objective, n_cond: usize) -> Req {
+    random_request(rng, 6, n_cond, objective, true, 3)
+}
+
+fn info_objectives() -> [Objective; 3] {
+    [Objective::Amf, Objective::Vtl, Objective::Uncertainty]
+}
+
+/// Degenerate geometry: duplicated rows, nearly collinear rows, zero-norm candidate rows, a
+/// block identical to the conditioning, rows of wildly different norm, and overall feature
+/// scales of 1e-6 and 1e6 (normalised).
+#[test]
+fn adversarial_requests_match_dense_reference() {
+    let mut rng = SplitMix(7);
+    for objective in info_objectives() {
+        let o = objective.name();
+
+        // duplicated rows everywhere: conditioning repeats, a block repeats target rows
+        let mut req = base_request(&mut rng, objective, 4);
+        let c = req.cond.clone();
+        req.cond.extend(&c);
+        req.cond.extend(&c);
+        let t0: Vec<f64> = req.targets[..6].iter().map(|&x| x as f64).collect();
+        req.push_block(0, &[t0.clone(), t0.clone(), t0], None);
+        check_against_reference(&req, &format!("duplicates {o}"));
+
+        // nearly collinear rows: one direction plus 1e-6 perturbations
+        let mut req = Req::empty(
+            6,
+            RankParams {
+                objective,
+                batch_size: 3,
+                n_tasks: 3,
+                ..RankParams::default()
+            },
+        );
+        let dir: Vec<f64> = (0..6).map(|_| rng.normal()).collect();
+        for _ in 0..12 {
+            req.targets
+                .extend(jitter(&mut rng, &dir, 1e-6).iter().map(|&x| x as f32));
+        }
+        for _ in 0..5 {
+            let s = rng.unif() + 0.5;
+            let row: Vec<f64> = jitter(&mut rng, &dir, 1e-6).iter().map(|x| x * s).collect();
+            req.cond.extend(row.iter().map(|&x| x as f32));
+        }
+        for t in 0..3 {
+            let rows: Vec<Vec<f64>> = (0..3)
+                .map(|_| {
+                    let s = 0.5 + t as f64;
+                    jitter(&mut rng, &dir, 1e-3).iter().map(|x| x * s).collect()
+                })
+                .collect();
+            req.push_block(t, &rows, None);
+        }
+        check_against_reference(&req, &format!("collinear {o}"));
+
+        // zero-norm candidate rows: inside a block, and a block made only of zeros
+        let mut req = base_request(&mut rng, objective, 3);
+        let mut rows: Vec<Vec<f64>> = (0..3)
+            .map(|_| (0..6).map(|_| rng.normal()).collect())
+            .collect();
+        rows.push(vec![0.0; 6]);
+        req.push_block(0, &rows, Some(0.7));
+        req.push_block(
+            req.params.n_tasks - 1,
+            &[vec![0.0; 6], vec![0.0; 6]],
+            Some(0.7),
+        );
+        check_against_reference(&req, &format!("zero rows {o}"));
+
+        // a block identical to the conditioning rows
+        let mut req = base_request(&mut rng, objective, 5);
+        let cond: Vec<Vec<f64>> = req
+            .cond
+            .chunks(6)
+            .map(|r| r.iter().map(|&x| x as f64).collect())
+            .collect();
+        req.push_block(1, &cond, Some(2.0));
+        check_against_reference(&req, &format!("block = conditioning {o}"));
+
+        // rows whose norms differ by 1e6
+        let mut req = base_request(&mut rng, objective, 4);
+        for (i, x) in req.cands.iter_mut().enumerate() {
+            if (i / 6) % 3 == 0 {
+                *x *= 1e3;
+            } else if (i / 6) % 3 == 1 {
+                *x *= 1e-3;
+            }
+        }
+        check_against_reference(&req, &format!("mixed norms {o}"));
+
+        // overall scales (normalize on)
+        let base = base_request(&mut rng, objective, 4);
+        for s in [1e-6f32, 1e6] {
+            check_against_reference(&base.scaled(s), &format!("scale {s} {o}"));
+        }
+    }
+    report_worst("adversarial requests");
+}
+
+/// Two tasks with identical blocks tie exactly in the reference; the engine ranks and picks the
+/// smaller id first even when its block comes later in the request.
+#[test]
+fn exact_ties_go_to_the_smaller_task_id() {
+    let mut rng = SplitMix(41);
+    for objective in info_objectives() {
+        for d in [3usize, 17, 64] {
+            let mut req = random_request(&mut rng, d, 4, objective, true, 1);
+            req.block_weight = None;
+            let n = req.params.n_tasks;
+            req.params.n_tasks = n + 2;
+            if let Some(c) = req.task_counts.as_mut() {
+                c.extend([0, 0]);
+            }
+            let rows: Vec<Vec<f64>> = (0..4)
+                .map(|_| (0..d).map(|_| 3.0 * rng.normal()).collect())
+                .collect();
+            req.push_block(n + 1, &rows, None);
+            req.push_block(n, &rows, None);
+            let out = run(&req);
+            let pos = |t: u32| out.ranking.iter().position(|x| x.task == t).unwrap();
+            let (a, b) = (&out.ranking[pos(n)], &out.ranking[pos(n + 1)]);
+            assert_eq!(
+                a.score,
+                b.score,
+                "{} d={d}: {:?}",
+                objective.name(),
+                out.ranking
+            );
+            assert_eq!(pos(n) + 1, pos(n + 1));
+            if pos(n) == 0 {
+                assert_eq!(out.picks, vec![n]);
+            }
+        }
+    }
+}
+
+/// With `normalize`, multiplying every embedding by 2^±20 (exact in f32) leaves scores,
+/// ranking and picks unchanged.
+#[test]
+fn normalised_scores_are_scale_invariant() {
+    let mut rng = SplitMix(99);
+    for objective in info_objectives() {
+        for n_d in [0, 3, 30] {
+            let req = random_request(&mut rng, 17, n_d, objective, true, 4);
+            let a = run(&req);
+            for s in [2f32.powi(20), 2f32.powi(-20)] {
+                let b = run(&req.scaled(s));
+                assert_eq!(a.picks, b.picks);
+                for (x, y) in a.ranking.iter().zip(&b.ranking) {
+                    assert_eq!(x.task, y.task);
+                    assert!((x.score - y.score).abs() <= 1e-9 * x.score.abs() + 1e-15);
+                }
+            }
+        }
+    }
+}
+
+/// Two mirror-image tasks (disjoint coordinates, identical values); task 0's block is already
+/// observed many times over in the conditioning, so task 1 must rank and be picked first.
+#[test]
+fn covered_task_ranks_below_uncovered() {
+    let mut rng = SplitMix(3);
+    let half: Vec<Vec<f64>> = (0..4)
+        .map(|_| (0..4).map(|_| rng.normal()).collect())
+        .collect();
+    let embed = |v: &[f64], task: usize| -> Vec<f64> {
+        let mut r = vec![0.0; 8];
+        r[4 * task..4 * task + 4].copy_from_slice(v);
+        r
+    };
+    for objective in info_objectives() {
+        let mut req = Req::empty(
+            8,
+            RankParams {
+                objective,
+                n_tasks: 2,
+                ..RankParams::default()
+            },
+        );
+        for task in 0..2 {
+            for v in &half {
+                let t = embed(&v.iter().map(|x| x * 0.9).collect::<Vec<_>>(), task);
+                req.targets.extend(t.iter().map(|&x| x as f32));
+            }
+        }
+        for task in 0..2u32 {
+            let rows: Vec<Vec<f64>> = half.iter().map(|v| embed(v, task as usize)).collect();
+            req.push_block(task, &rows, None);
+        }
+        for _ in 0..10 {
+            for v in &half {
+                req.cond.extend(embed(v, 0).iter().map(|&x| x as f32));
+            }
+        }
+        let out = run(&req);
+        assert_eq!(
+            out.ranking[0].task,
+            1,
+            "{}: {:?}",
+            objective.name(),
+            out.ranking
+        );
+        assert!(out.ranking[0].score > 2.0 * out.ranking[1].score);
+        assert_eq!(out.picks, vec![1]);
+        check_against_reference(&req, &format!("covered {}", objective.name()));
+    }
+}
+
+/// T tasks on orthogonal coordinates with identical structure: greedy batches pick every task
+/// once before any repeat (B = T and B = 2T).
+#[test]
+fn disjoint_symmetric_tasks_are_each_picked_before_any_repeat() {
+    let mut rng = SplitMix(11);
+    let n_tasks = 4usize;
+    let k = 3;
+    let pattern_t: Vec<Vec<f64>> = (0..5)
+        .map(|_| (0..k).map(|_| rng.normal()).collect())
+        .collect();
+    let pattern_b: Vec<Vec<f64>> = (0..4)
+        .map(|_| (0..k).map(|_| rng.normal()).collect())
+        .collect();
+    let pattern_c: Vec<Vec<f64>> = (0..2)
+        .map(|_| (0..k).map(|_| rng.normal()).collect())
+        .collect();
+    let embed = |v: &[f64], task: usize| -> Vec<f64> {
+        let mut r = vec![0.0; n_tasks * k];
+        r[k * task..k * task + k].copy_from_slice(v);
+        r
+    };
+    for objective in info_objectives() {
+        for with_cond in [false, true] {
+            for batch in [n_tasks, 2 * n_tasks] {
+                let mut req = Req::empty(
+                    n_tasks * k,
+                    RankParams {
+                        objective,
+                        batch_size: batch as u32,
+                        n_tasks: n_tasks as u32,
+                        ..RankParams::default()
+                    },
+                );
+                for t in 0..n_tasks {
+                    for v in &pattern_t {
+                        req.targets.extend(embed(v, t).iter().map(|&x| x as f32));
+                    }
+                    if with_cond {
+                        for v in &pattern_c {
+                            req.cond.extend(embed(v, t).iter().map(|&x| x as f32));
+                        }
+                    }
+                }
+                for t in 0..n_tasks {
+                    let rows: Vec<Vec<f64>> = pattern_b.iter().map(|v| embed(v, t)).collect();
+                    req.push_block(t as u32, &rows, None);
+                }
+                let out = run(&req);
+                for round in out.picks.chunks(n_tasks) {
+                    let mut r = round.to_vec();
+                    r.sort_unstable();
+                    assert_eq!(
+                        r,
+                        (0..n_tasks as u32).collect::<Vec<_>>(),
+                        "{} cond={with_cond} B={batch}: picks {:?}",
+                        objective.name(),
+                        out.picks
+                    );
+                }
+            }
+        }
+    }
+}
+
+/// `uniform`: the same seed gives the same picks, another seed other picks; many picks cover
+/// every ranked task and never a task without blocks; scores are 0, ranking by id.
+#[test]
+fn uniform_is_deterministic_in_seed_and_covers_ranked_tasks() {
+    let mut rng = SplitMix(5);
+    let mut req = random_request(&mut rng, 3, 2, Objective::Uniform, true, 2000);
+    // make task n_tasks unranked for sure
+    req.params.n_tasks += 1;
+    if let Some(c) = req.task_counts.as_mut() {
+        c.push(0);
+    }
+    let a = run(&req);
+    let b = run(&req);
+    assert_eq!(a.picks, b.picks);
+    req.params.seed ^= 1;
+    let c = run(&req);
+    assert_ne!(a.picks, c.picks);
+    let mut ranked: Vec<u32> = req.block_task.clone();
+    ranked.sort_unstable();
+    ranked.dedup();
+    assert_eq!(a.ranking.iter().map(|t| t.task).collect::<Vec<_>>(), ranked);
+    assert!(a.ranking.iter().all(|t| t.score == 0.0));
+    let mut seen = a.picks.clone();
+    seen.sort_unstable();
+    seen.dedup();
+    assert_eq!(seen, ranked);
+    // seed 0 follows the published SplitMix64 stream
+    req.params.seed = 0;
+    req.params.batch_size = 3;
+    let n = ranked.len() as u128;
+    let expect: Vec<u32> = [
+        0xE220A8397B1DCDAFu64,
+        0x6E789E6AA1B965F4,
+        0x06C45D188009454F,
+    ]
+    .iter()
+    .map(|&x| ranked[((x as u128 * n) >> 64) as usize])
+    .collect();
+    assert_eq!(run(&req).picks, expect);
+}
+
+/// `rebalance`: lowest count first, ties to the smaller id, counts incremented per pick; tasks
+/// without blocks are never ranked; no counts means all zero.
+#[test]
+fn rebalance_follows_counts_and_ties() {
+    let mut req = Req::empty(
+        2,
+        RankParams {
+            objective: Objective::Rebalance,
+            batch_size: 5,
+            n_tasks: 5,
+            ..RankParams::default()
+        },
+    );
+    req.targets = vec![1.0, 0.5];
+    for t in [2u32, 0, 1, 3] {
+        req.push_block(t, &[vec![1.0, t as f64]], None);
+    }
+    req.task_counts = Some(vec![3, 1, 1, 0, 0]); // task 4 has no block
+    let out = run(&req);
+    let ranking: Vec<(u32, f64)> = out.ranking.iter().map(|t| (t.task, t.score)).collect();
+    assert_eq!(ranking, vec![(3, 0.0), (1, -1.0), (2, -1.0), (0, -3.0)]);
+    assert_eq!(out.picks, vec![3, 1, 2, 3, 1]);
+    req.task_counts = None;
+    assert_eq!(run(&req).picks, vec![0, 1, 2, 3, 0]);
+}
+
+/// Without `target_tasks` the diagnostics are NaN with zero counts; a task without target rows
+/// gets NaN while the others get their reference mean.
+#[test]
+fn diagnostics_follow_target_tasks() {
+    let mut rng = SplitMix(17);
+    for objective in Objective::ALL {
+        let mut req = random_request(&mut rng, 5, 4, objective, true, 2);
+        req.target_tasks = None;
+        let out = run(&req);
+        assert!(out
+            .diagnostics
+            .iter()
+            .all(|d| d.n_targets == 0 && d.mean_posterior_variance.is_nan()));
+        let n = req.n_targets() as u32;
+        req.target_tasks = Some((0..n).map(|a| a % 2).collect());
+        req.params.n_tasks = req.params.n_tasks.max(3);
+        if let Some(c) = req.task_counts.as_mut() {
+            c.resize(req.params.n_tasks as usize, 0);
+        }
+        let out = run(&req);
+        check_diagnostics(&req, &out, &Reference::new(&req), objective.name());
+        assert!(out.diagnostics[2].mean_posterior_variance.is_nan());
+    }
+}
+
+/// Requests that make the kernel or the weights undefined are errors naming the field, for
+/// every objective; no panic.
+#[test]
+fn undefined_requests_are_errors() {
+    let mut rng = SplitMix(23);
+    for objective in Objective::ALL {
+        let mut req = random_request(&mut rng, 4, 2, objective, true, 2);
+        let good = req.clone();
+        req.targets.iter_mut().for_each(|x| *x = 0.0);
+        let e = rank(&req.view(), &EngineOptions::default()).unwrap_err();
+        assert_eq!(
+            (e.kind, e.field),
+            (EngineErrorKind::InvalidInput, "targets")
+        );
+        assert!(e.message.contains("cannot normalize"), "{e}");
+        // without normalisation zero targets are fine: nothing to learn about them
+        req.params.normalize = false;
+        let out = run(&req);
+        if matches!(objective, Objective::Amf | Objective::Vtl) {
+            assert!(out.ranking.iter().all(|t| t.score == 0.0));
+        }
+
+        let mut req = good.clone();
+        req.target_weights = Some(vec![0.0; req.n_targets()]);
+        let e = rank(&req.view(), &EngineOptions::default()).unwrap_err();
+        assert_eq!(
+            (e.kind, e.field),
+            (EngineErrorKind::InvalidInput, "target_weights")
+        );
+    }
+}
+
+/// Shapes at the edge of what validation admits: d = 0, no candidate blocks at all, zero picks,
+/// a single row everywhere. The engine answers without panicking.
+#[test]
+fn degenerate_shapes_do_not_panic() {
+    for objective in Objective::ALL {
+        // d = 0 without normalisation: every variance and gain is 0
+        let rows = |n| MatrixView {
+            data: &[],
+            rows: n,
+            cols: 0,
+        };
+        let view = RankRequestView {
+            params: RankParams {
+                objective,
+                normalize: false,
+                batch_size: 2,
+                n_tasks: 2,
+                ..RankParams::default()
+            },
+            conditioning: rows(3),
+            targets: rows(4),
+            target_weights: None,
+            target_tasks: Some(&[0, 0, 1, 1]),
+            candidates: rows(3),
+            candidate_block: &[0, 0, 1],
+            block_task: &[1, 0],
+            block_weight: None,
+            task_counts: None,
+        };
+        let out = rank(&view, &EngineOptions::default()).unwrap();
+        assert_eq!(out.picks.len(), 2);
+        if objective != Objective::Rebalance {
+            assert!(
+                out.ranking.iter().all(|t| t.score == 0.0),
+                "{:?}",
+                out.ranking
+            );
+        }
+        assert!(out
+            .diagnostics
+            .iter()
+            .all(|d| d.mean_posterior_variance == 0.0));
+
+        // no blocks: nothing ranked, nothing picked, diagnostics still there
+        let mut req = Req::empty(
+            3,
+            RankParams {
+                objective,
+                batch_size: 3,
+                n_tasks: 2,
+                ..RankParams::default()
+            },
+        );
+        req.targets = vec![1.0, 2.0, 3.0];
+        req.target_tasks = Some(vec![1]);
+        req.cond = vec![0.5, 0.0, 1.0];
+        let out = run(&req);
+        assert!(out.ranking.is_empty() && out.picks.is_empty());
+        assert!(out.diagnostics[1].mean_posterior_variance > 0.0);
+
+        // zero picks still rank; one row everywhere
+        req.push_block(0, &[vec![1.0, 0.0, 0.0]], None);
+        req.params.batch_size = 0;
+        let out = run(&req);
+        assert_eq!(out.ranking.len(), 1);
+        assert!(out.picks.is_empty());
+    }
+}
+
+/// Thread count changes only the summation order.
+#[test]
+fn thread_count_does_not_change_results() {
+    let mut rng = SplitMix(31);
+    for objective in info_objectives() {
+        let mut req = random_request(&mut rng, 64, 70, objective, true, 3);
+        // enough targets for the chunked pass to split across workers
+        let t = req.targets.clone();
+        for _ in 0..40 {
+            req.targets.extend(&t);
+        }
+        req.target_weights = None;
+        req.target_tasks = None;
+        let a = rank(&req.view(), &EngineOptions { threads: 1 }).unwrap();
+        let b = rank(&req.view(), &EngineOptions { threads: 3 }).unwrap();
+        assert_eq!(a.picks, b.picks);
+        for (x, y) in a.ranking.iter().zip(&b.ranking) {
+            assert_eq!(x.task, y.task);
+            assert!((x.score - y.score).abs() <= 1e-12 * x.score.abs());
+        }
+    }
+}
+
+/// One timed run at the size of the lead's benchmark (T=10, N=20000, R=5000 in 100 blocks of
+/// 50, d=1024, n_D=2000, B=4). Run with `--ignored --nocapture`; prints, asserts nothing on time.
+#[test]
+#[ignore]
+fn large_request_timing() {
+    // RUST_LOG=amf_selector=debug shows the phases
+    let _ = tracing_subscriber::fmt()
+        .with_env_filter(tracing_subscriber::EnvFilter::from_default_env())
+        .try_init();
+    let (t, n, d, n_d, blocks, m) = (
+        10usize,
+        20_000usize,
+        1024usize,
+        2000usize,
+        100usize,
+        50usize,
+    );
+    let mut rng = SplitMix(1);
+    let mut gen =
+        |rows: usize| -> Vec<f32> { (0..rows * d).map(|_| (rng.unif() - 0.5) as f32).collect() };
+    let mut req = Req::empty(
+        d,
+        RankParams {
+            objective: Objective::Amf,
+            batch_size: 4,
+            n_tasks: t as u32,
+            ..RankParams::default()
+        },
+    );
+    req.targets = gen(n);
+    req.cond = gen(n_d);
+    req.cands = gen(blocks * m);
+    req.cand_block = (0..blocks * m).map(|r| (r / m) as u32).collect();
+    req.block_task = (0..blocks).map(|b| (b % t) as u32).collect();
+    req.target_tasks = Some((0..n).map(|a| (a % t) as u32).collect());
+    for objective in [Objective::Amf, Objective::Vtl, Objective::Uncertainty] {
+        req.params.objective = objective;
+        let started = std::time::Instant::now();
+        let out = rank(&req.view(), &EngineOptions::default()).unwrap();
+        println!(
+            "{}: rank took {:.3} s (compute_us {:.0}), picks {:?}",
+            objective.name(),
+            started.elapsed().as_secs_f64(),
+            out.timings.compute_us,
+            out.picks
+        );
+    }
+}
