@@ -4,6 +4,8 @@
 
 use std::io::Write;
 use std::path::Path;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
 use std::time::Duration;
 
 use amf_bridge::transport::{Ipc, SelectorPorts};
@@ -59,6 +61,23 @@ pub fn check_shm_capacity(dir: &Path, max_request_bytes: u64) -> Result<(), Serv
     Ok(())
 }
 
+/// A flag raised by SIGINT and SIGTERM that stays raised.
+///
+/// iceoryx2 remembers only the last signal it caught, so a SIGCONT right after a SIGTERM (a
+/// stopped selector that is resumed and terminated at once) would erase the termination request.
+/// This flag is chained in front of iceoryx2's handler, which keeps working as before.
+fn termination_flag() -> Result<Arc<AtomicBool>, ServeError> {
+    let flag = Arc::new(AtomicBool::new(false));
+    for signal in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
+        signal_hook::flag::register(signal, Arc::clone(&flag)).map_err(|e| {
+            ServeError::Iceoryx(format!(
+                "cannot register a handler for signal {signal}: {e}"
+            ))
+        })?;
+    }
+    Ok(flag)
+}
+
 /// Runs the service until SIGINT/SIGTERM.
 pub fn serve(config: &Config) -> Result<(), ServeError> {
     let service = &config.service;
@@ -80,6 +99,7 @@ pub fn serve(config: &Config) -> Result<(), ServeError> {
         tracing::info!("termination requested during start-up");
         return Ok(());
     }
+    let terminate = termination_flag()?;
     // A selector that was killed leaves its resources behind; a restart removes them first.
     let cleanup = node.try_cleanup_dead_nodes();
     tracing::debug!(?cleanup, "removed resources of dead nodes");
@@ -101,6 +121,9 @@ pub fn serve(config: &Config) -> Result<(), ServeError> {
 
     let mut answered: u64 = 0;
     let on_event = |id: WaitSetAttachmentId<Ipc>| {
+        if terminate.load(Ordering::Relaxed) {
+            return CallbackProgression::Stop;
+        }
         if id.has_event_from(&requests) {
             // Drain the listener or the WaitSet fires again at once.
             let _ = ports.request_ready.try_wait(|_| {});
@@ -116,10 +139,13 @@ pub fn serve(config: &Config) -> Result<(), ServeError> {
     let mut on_event = on_event;
     loop {
         match waitset.wait_and_process(&mut on_event) {
-            // EINTR from any signal (SIGCONT after SIGSTOP, SIGWINCH, ...): wait again. A real
-            // SIGINT/SIGTERM is seen by the next wait, which then returns TerminationRequest.
-            Ok(WaitSetRunResult::Interrupt) => continue,
-            Ok(WaitSetRunResult::TerminationRequest) => {
+            // EINTR from a signal that is no termination request (SIGCONT after SIGSTOP, ...).
+            Ok(WaitSetRunResult::Interrupt) if !terminate.load(Ordering::Relaxed) => continue,
+            Ok(
+                WaitSetRunResult::TerminationRequest
+                | WaitSetRunResult::Interrupt
+                | WaitSetRunResult::StopRequest,
+            ) => {
                 tracing::info!("shutting down on signal");
                 break;
             }

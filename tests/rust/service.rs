@@ -250,3 +250,16 @@ fn a_second_selector_on_the_same_instance_is_refused() {
     let stderr = String::from_utf8_lossy(&output.stderr);
     assert!(stderr.contains("another selector"), "{stderr}");
 }
+
+#[test]
+fn a_sigterm_followed_by_sigcont_while_stopped_still_stops_the_selector() {
+    // iceoryx2 remembers only the last signal; the selector keeps its own termination flag.
+    let mut selector = Selector::start(&unique("termcont"));
+    selector.signal(Signal::SIGSTOP);
+    selector.signal(Signal::SIGTERM);
+    selector.signal(Signal::SIGCONT);
+    let status = selector
+        .wait(Duration::from_secs(10))
+        .expect("selector missed the SIGTERM");
+    assert!(status.success(), "exit status {status:?}");
+}
