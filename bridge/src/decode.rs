@@ -4,7 +4,11 @@
 use crate::error::{fail, WireError};
 use crate::limits::{Limits, ParamDefaults};
 use crate::sections::{Section, SectionTable};
-use crate::view::{MatrixView, Objective, RankParams, RankRequestView};
+use crate::view::{
+    ConditioningPairs, GpParams, GpRequestView, Kernel, MatrixView, Objective, PoolParams,
+    PoolRequestView, RankParams, RankRequestView, TrajectoryPool, DEFAULT_STATE_LENGTHSCALE,
+    DEFAULT_TASK_LENGTHSCALE,
+};
 use crate::wire::{
     ErrorCode, FieldId, RequestHeader, RequestKind, PROTOCOL_VERSION, REQUEST_MAGIC,
 };
@@ -12,6 +16,53 @@ use crate::wire::{
 /// Fields a request may carry.
 pub fn is_request_field(field: FieldId) -> bool {
     (1..32).contains(&field.code())
+}
+
+/// The arrays of a generic `rank` request.
+pub const RANK_FIELDS: &[FieldId] = &[
+    FieldId::Conditioning,
+    FieldId::Targets,
+    FieldId::TargetWeights,
+    FieldId::TargetTasks,
+    FieldId::Candidates,
+    FieldId::CandidateBlock,
+    FieldId::BlockTask,
+    FieldId::BlockWeight,
+    FieldId::TaskCounts,
+];
+
+/// The arrays of a `pool` request.
+pub const POOL_FIELDS: &[FieldId] = &[
+    FieldId::Conditioning,
+    FieldId::TaskCounts,
+    FieldId::PoolEmbeddings,
+    FieldId::PoolTraj,
+    FieldId::TrajTask,
+    FieldId::TrajLoglik,
+    FieldId::TaskWeights,
+];
+
+/// The arrays of a `gp` request.
+pub const GP_FIELDS: &[FieldId] = &[
+    FieldId::TaskCounts,
+    FieldId::PoolTraj,
+    FieldId::TrajTask,
+    FieldId::TrajLoglik,
+    FieldId::TaskWeights,
+    FieldId::PoolStates,
+    FieldId::TaskFeatures,
+    FieldId::ConditioningStates,
+    FieldId::ConditioningTasks,
+];
+
+/// The arrays a request of `kind` may carry (none for `ping`, which carries anything).
+pub fn fields_of(kind: RequestKind) -> &'static [FieldId] {
+    match kind {
+        RequestKind::Rank => RANK_FIELDS,
+        RequestKind::Pool => POOL_FIELDS,
+        RequestKind::Gp => GP_FIELDS,
+        RequestKind::Ping => &[],
+    }
 }
 
 /// Checks a `ping`: the envelope and the section table, not the values.
@@ -43,21 +94,7 @@ pub fn decode_request<'a>(
     limits: &Limits,
     defaults: &ParamDefaults,
 ) -> Result<RankRequestView<'a>, WireError> {
-    check_envelope(header, limits)?;
-    if request_kind(header) != Some(RequestKind::Rank) {
-        return fail(
-            ErrorCode::Unsupported,
-            FieldId::Kind,
-            "this is not a rank request",
-        );
-    }
-    let table = SectionTable::parse(
-        &header.sections,
-        header.n_sections,
-        payload,
-        header.payload_bytes,
-        is_request_field,
-    )?;
+    let table = open_request(header, payload, limits, RequestKind::Rank)?;
     let params = check_params(header, limits, defaults)?;
 
     let targets = matrix(table.require(FieldId::Targets)?, None, limits)?;
@@ -154,6 +191,446 @@ pub fn decode_request<'a>(
     })
 }
 
+/// Checks the envelope, that the header is of `kind`, and the section table, which may only
+/// hold arrays of `kind`.
+fn open_request<'a>(
+    header: &'a RequestHeader,
+    payload: &'a [u8],
+    limits: &Limits,
+    kind: RequestKind,
+) -> Result<SectionTable<'a>, WireError> {
+    check_envelope(header, limits)?;
+    if request_kind(header) != Some(kind) {
+        return fail(
+            ErrorCode::Unsupported,
+            FieldId::Kind,
+            format!(
+                "this is not a {} request (kind {} = {})",
+                kind.name(),
+                kind.name(),
+                kind.code()
+            ),
+        );
+    }
+    let table = SectionTable::parse(
+        &header.sections,
+        header.n_sections,
+        payload,
+        header.payload_bytes,
+        is_request_field,
+    )?;
+    let allowed = fields_of(kind);
+    for &field in FieldId::ALL {
+        if is_request_field(field) && !allowed.contains(&field) && table.get(field).is_some() {
+            let names: Vec<&str> = allowed.iter().map(|f| f.name()).collect();
+            return fail(
+                ErrorCode::BadSection,
+                field,
+                format!(
+                    "{} is not a field of a {} request (its fields: {})",
+                    field.name(),
+                    kind.name(),
+                    names.join(", ")
+                ),
+            );
+        }
+    }
+    Ok(table)
+}
+
+/// Checks `header` and `payload` of a `pool` request completely and returns typed views into
+/// `payload` (DESIGN.md §3, "Pool request").
+pub fn decode_pool_request<'a>(
+    header: &'a RequestHeader,
+    payload: &'a [u8],
+    limits: &Limits,
+    defaults: &ParamDefaults,
+) -> Result<PoolRequestView<'a>, WireError> {
+    let table = open_request(header, payload, limits, RequestKind::Pool)?;
+    let params = check_params(header, limits, defaults)?;
+    let pool = check_pool_params(header)?;
+    let n_tasks = params.n_tasks as usize;
+
+    let section = table.require(FieldId::PoolEmbeddings)?;
+    let data = section.f32()?;
+    let [t, s, d] = *section.shape else {
+        return fail(
+            ErrorCode::BadShape,
+            FieldId::PoolEmbeddings,
+            format!(
+                "pool_embeddings must be 3-D [T, S, d], got shape {:?}",
+                section.shape
+            ),
+        );
+    };
+    if t != n_tasks as u64 {
+        return fail(
+            ErrorCode::BadShape,
+            FieldId::PoolEmbeddings,
+            format!("pool_embeddings has T = {t} tasks (first dimension) but n_tasks is {n_tasks}: they must agree"),
+        );
+    }
+    if s == 0 {
+        return fail(
+            ErrorCode::BadShape,
+            FieldId::PoolEmbeddings,
+            "pool_embeddings must hold at least one pool state (S ≥ 1)",
+        );
+    }
+    if d == 0 {
+        return fail(
+            ErrorCode::BadShape,
+            FieldId::PoolEmbeddings,
+            "pool_embeddings must have d ≥ 1 columns",
+        );
+    }
+    if d > limits.max_dim {
+        return fail(
+            ErrorCode::LimitExceeded,
+            FieldId::PoolEmbeddings,
+            format!(
+                "pool_embeddings has d = {d}; the limit max_dim is {}",
+                limits.max_dim
+            ),
+        );
+    }
+    check_pair_rows(FieldId::PoolEmbeddings, t, s, limits)?;
+    let (n_states, dim) = (s as usize, d as usize);
+    let pool_embeddings = MatrixView::new(data, n_tasks * n_states, dim).ok_or_else(|| {
+        WireError::new(
+            ErrorCode::BadShape,
+            FieldId::PoolEmbeddings,
+            "pool_embeddings's shape disagrees with its length",
+        )
+    })?;
+    let trajectories = trajectory_pool(&table, n_states, n_tasks, limits)?;
+    let conditioning = table
+        .get(FieldId::Conditioning)
+        .map(|s| matrix_named(s, Some((dim, "pool_embeddings")), limits))
+        .transpose()?;
+    let task_counts = table
+        .get(FieldId::TaskCounts)
+        .map(|s| vector_u32(s, n_tasks, "one per task (n_tasks)"))
+        .transpose()?;
+
+    check_finite(FieldId::PoolEmbeddings, pool_embeddings.data)?;
+    if let Some(c) = conditioning {
+        check_finite(FieldId::Conditioning, c.data)?;
+    }
+    Ok(PoolRequestView {
+        params,
+        pool,
+        pool_embeddings,
+        trajectories,
+        conditioning,
+        task_counts,
+    })
+}
+
+/// Checks `header` and `payload` of a `gp` request completely and returns typed views into
+/// `payload` (DESIGN.md §3, "GP request").
+pub fn decode_gp_request<'a>(
+    header: &'a RequestHeader,
+    payload: &'a [u8],
+    limits: &Limits,
+    defaults: &ParamDefaults,
+) -> Result<GpRequestView<'a>, WireError> {
+    let table = open_request(header, payload, limits, RequestKind::Gp)?;
+    let params = check_params(header, limits, defaults)?;
+    let pool = check_pool_params(header)?;
+    let gp = check_gp_params(header)?;
+    let n_tasks = params.n_tasks as usize;
+
+    let pool_states = matrix_named(table.require(FieldId::PoolStates)?, None, limits)?;
+    if pool_states.rows == 0 {
+        return fail(
+            ErrorCode::BadShape,
+            FieldId::PoolStates,
+            "pool_states must hold at least one pool state (S ≥ 1)",
+        );
+    }
+    let task_features = matrix_named(table.require(FieldId::TaskFeatures)?, None, limits)?;
+    if task_features.rows != n_tasks {
+        return fail(
+            ErrorCode::BadShape,
+            FieldId::TaskFeatures,
+            format!(
+                "task_features has {} rows but n_tasks is {n_tasks}: one row per task",
+                task_features.rows
+            ),
+        );
+    }
+    check_pair_rows(
+        FieldId::PoolStates,
+        n_tasks as u64,
+        pool_states.rows as u64,
+        limits,
+    )?;
+    let n_states = pool_states.rows;
+    let trajectories = trajectory_pool(&table, n_states, n_tasks, limits)?;
+    let conditioning = match (
+        table.get(FieldId::ConditioningStates),
+        table.get(FieldId::ConditioningTasks),
+    ) {
+        (None, None) => None,
+        (Some(states), Some(tasks)) => {
+            let states = matrix_named(states, Some((pool_states.cols, "pool_states")), limits)?;
+            let tasks = vector_u32(tasks, states.rows, "one per row of conditioning_states")?;
+            check_ids(FieldId::ConditioningTasks, tasks, params.n_tasks)?;
+            Some(ConditioningPairs { states, tasks })
+        }
+        (Some(_), None) => {
+            return fail(
+                ErrorCode::MissingField,
+                FieldId::ConditioningTasks,
+                "conditioning_tasks is required with conditioning_states: the task of each conditioning state",
+            )
+        }
+        (None, Some(_)) => {
+            return fail(
+                ErrorCode::MissingField,
+                FieldId::ConditioningStates,
+                "conditioning_states is required with conditioning_tasks: the state of each conditioning pair",
+            )
+        }
+    };
+    let task_counts = table
+        .get(FieldId::TaskCounts)
+        .map(|s| vector_u32(s, n_tasks, "one per task (n_tasks)"))
+        .transpose()?;
+
+    check_finite(FieldId::PoolStates, pool_states.data)?;
+    check_finite(FieldId::TaskFeatures, task_features.data)?;
+    if let Some(c) = conditioning {
+        check_finite(FieldId::ConditioningStates, c.states.data)?;
+    }
+    Ok(GpRequestView {
+        params,
+        pool,
+        gp,
+        pool_states,
+        task_features,
+        trajectories,
+        conditioning,
+        task_counts,
+    })
+}
+
+/// The generic request a pool of `n_states` states and `n_tasks` tasks reduces to has
+/// `n_tasks · n_states` target rows (and as many candidate rows at most).
+fn check_pair_rows(
+    field: FieldId,
+    n_tasks: u64,
+    n_states: u64,
+    limits: &Limits,
+) -> Result<(), WireError> {
+    if n_states > limits.max_rows {
+        return fail(
+            ErrorCode::LimitExceeded,
+            field,
+            format!(
+                "{} has S = {n_states} pool states; the limit max_rows is {}",
+                field.name(),
+                limits.max_rows
+            ),
+        );
+    }
+    let pairs = n_tasks.saturating_mul(n_states);
+    if pairs > limits.max_rows {
+        return fail(
+            ErrorCode::LimitExceeded,
+            field,
+            format!(
+                "{} pairs every one of its S = {n_states} states with every one of T = {n_tasks} tasks: T·S = {pairs} target rows; the limit max_rows is {}",
+                field.name(),
+                limits.max_rows
+            ),
+        );
+    }
+    Ok(())
+}
+
+/// The trajectory arrays shared by pool and GP requests.
+fn trajectory_pool<'a>(
+    table: &SectionTable<'a>,
+    n_states: usize,
+    n_tasks: usize,
+    limits: &Limits,
+) -> Result<TrajectoryPool<'a>, WireError> {
+    let section = table.require(FieldId::TrajTask)?;
+    let traj_task = vector_u32(section, vector_len(section)?, "")?;
+    let m = traj_task.len();
+    if m == 0 {
+        return fail(
+            ErrorCode::BadShape,
+            FieldId::TrajTask,
+            "traj_task must list at least one trajectory (M ≥ 1)",
+        );
+    }
+    let blocks = (m as u64).saturating_mul(n_tasks as u64);
+    if blocks > limits.max_blocks {
+        return fail(
+            ErrorCode::LimitExceeded,
+            FieldId::TrajTask,
+            format!(
+                "traj_task has M = {m} trajectories, re-paired with T = {n_tasks} tasks that is M·T = {blocks} proxy blocks; the limit max_blocks is {}",
+                limits.max_blocks
+            ),
+        );
+    }
+    let pool_traj = vector_u32(
+        table.require(FieldId::PoolTraj)?,
+        n_states,
+        "one per pool state (S)",
+    )?;
+    check_trajectories(pool_traj, m)?;
+    check_ids(FieldId::TrajTask, traj_task, n_tasks as u32)?;
+
+    let section = table.require(FieldId::TrajLoglik)?;
+    let data = section.f32()?;
+    if section.shape != [m as u64, n_tasks as u64] {
+        return fail(
+            ErrorCode::BadShape,
+            FieldId::TrajLoglik,
+            format!(
+                "traj_loglik must have shape [M, T] = [{m}, {n_tasks}] (one log-likelihood per trajectory and task), got {:?}",
+                section.shape
+            ),
+        );
+    }
+    let traj_loglik = MatrixView::new(data, m, n_tasks).ok_or_else(|| {
+        WireError::new(
+            ErrorCode::BadShape,
+            FieldId::TrajLoglik,
+            "traj_loglik's shape disagrees with its length",
+        )
+    })?;
+    check_finite(FieldId::TrajLoglik, traj_loglik.data)?;
+
+    let task_weights = table
+        .get(FieldId::TaskWeights)
+        .map(|s| vector_f32(s, n_tasks, "one per task (n_tasks)"))
+        .transpose()?;
+    if let Some(w) = task_weights {
+        check_finite(FieldId::TaskWeights, w)?;
+        check_non_negative(FieldId::TaskWeights, w)?;
+        if w.iter().all(|&x| x == 0.0) {
+            return fail(
+                ErrorCode::BadParameter,
+                FieldId::TaskWeights,
+                "task_weights are all 0: at least one target task needs a positive weight",
+            );
+        }
+    }
+    Ok(TrajectoryPool {
+        pool_traj,
+        traj_task,
+        traj_loglik,
+        task_weights,
+    })
+}
+
+/// `pool_traj` must enumerate trajectories 0..M-1 in order, each with at least one state.
+fn check_trajectories(pool_traj: &[u32], m: usize) -> Result<(), WireError> {
+    let field = FieldId::PoolTraj;
+    let mut expected_next = 0u64;
+    for (i, &j) in pool_traj.iter().enumerate() {
+        let j = j as u64;
+        if j >= m as u64 {
+            return fail(
+                ErrorCode::OutOfRange,
+                field,
+                format!("pool_traj[{i}] = {j} but there are {m} trajectories (len(traj_task))"),
+            );
+        }
+        if j + 1 < expected_next {
+            return fail(
+                ErrorCode::BadShape,
+                field,
+                format!(
+                    "pool_traj must be non-decreasing (each trajectory's states contiguous): pool_traj[{i}] = {j} after {}",
+                    expected_next - 1
+                ),
+            );
+        }
+        if j > expected_next {
+            return fail(
+                ErrorCode::BadShape,
+                field,
+                format!(
+                    "trajectory {expected_next} has no pool states (pool_traj jumps to {j} at index {i})"
+                ),
+            );
+        }
+        expected_next = j + 1;
+    }
+    if expected_next != m as u64 {
+        return fail(
+            ErrorCode::BadShape,
+            field,
+            format!("trajectories {expected_next}..{m} have no pool states: every trajectory of traj_task needs at least one state in pool_traj"),
+        );
+    }
+    Ok(())
+}
+
+/// `temperature` (0 → 1, else finite and > 0) and `max_proxies` (0 → all).
+fn check_pool_params(header: &RequestHeader) -> Result<PoolParams, WireError> {
+    Ok(PoolParams {
+        temperature: positive(header.temperature, 1.0, FieldId::Temperature)?,
+        max_proxies: (header.max_proxies != 0).then_some(header.max_proxies),
+    })
+}
+
+/// `kernel` code and the two lengthscales (0 → the defaults).
+fn check_gp_params(header: &RequestHeader) -> Result<GpParams, WireError> {
+    let kernel = Kernel::from_code(header.kernel).ok_or_else(|| {
+        let known: Vec<String> = Kernel::ALL
+            .iter()
+            .map(|k| format!("{} {}", k.name(), k.code()))
+            .collect();
+        WireError::new(
+            ErrorCode::BadParameter,
+            FieldId::KernelParam,
+            format!(
+                "kernel code {} is unknown ({})",
+                header.kernel,
+                known.join(", ")
+            ),
+        )
+    })?;
+    Ok(GpParams {
+        kernel,
+        state_lengthscale: positive(
+            header.state_lengthscale,
+            DEFAULT_STATE_LENGTHSCALE,
+            FieldId::StateLengthscale,
+        )?,
+        task_lengthscale: positive(
+            header.task_lengthscale,
+            DEFAULT_TASK_LENGTHSCALE,
+            FieldId::TaskLengthscale,
+        )?,
+    })
+}
+
+/// `value`, or `default` when it is 0; it must be finite and > 0.
+fn positive(value: f64, default: f64, field: FieldId) -> Result<f64, WireError> {
+    let v = if value == 0.0 { default } else { value };
+    if v.is_finite() && v > 0.0 {
+        Ok(v)
+    } else {
+        fail(
+            ErrorCode::BadParameter,
+            field,
+            format!(
+                "{} must be finite and > 0 (0 selects the default {default}), got {value}",
+                field.name()
+            ),
+        )
+    }
+}
+
 fn check_envelope(header: &RequestHeader, limits: &Limits) -> Result<(), WireError> {
     if header.magic != REQUEST_MAGIC {
         return fail(
@@ -176,7 +653,10 @@ fn check_envelope(header: &RequestHeader, limits: &Limits) -> Result<(), WireErr
         return fail(
             ErrorCode::Unsupported,
             FieldId::Kind,
-            format!("request kind {} is not supported (rank = 1)", header.kind),
+            format!(
+                "request kind {} is not supported (rank 1, ping 2, pool 3, gp 4)",
+                header.kind
+            ),
         );
     }
     if header.payload_bytes > limits.max_request_bytes {
@@ -204,21 +684,6 @@ fn check_params(
             format!("objective code {} is unknown (amf 0, vtl 1, uncertainty 2, uniform 3, rebalance 4)", header.objective),
         )
     })?;
-    let positive = |value: f64, default: f64, field: FieldId| -> Result<f64, WireError> {
-        let v = if value == 0.0 { default } else { value };
-        if v.is_finite() && v > 0.0 {
-            Ok(v)
-        } else {
-            fail(
-                ErrorCode::BadParameter,
-                field,
-                format!(
-                    "{} must be finite and > 0 (0 selects the default), got {value}",
-                    field.name()
-                ),
-            )
-        }
-    };
     let noise_var = positive(header.noise_var, defaults.noise_var, FieldId::NoiseVar)?;
     let prior_var = positive(header.prior_var, defaults.prior_var, FieldId::PriorVar)?;
     let normalize = match header.normalize {
@@ -316,6 +781,16 @@ fn matrix<'a>(
     dim: Option<usize>,
     limits: &Limits,
 ) -> Result<MatrixView<'a, f32>, WireError> {
+    matrix_named(s, dim.map(|d| (d, "targets")), limits)
+}
+
+/// A 2-D f32 section within the row and dimension limits; with `dim = Some((d, other))` it
+/// must have `d` columns like the array called `other`, else at least one column.
+fn matrix_named<'a>(
+    s: &Section<'a>,
+    dim: Option<(usize, &str)>,
+    limits: &Limits,
+) -> Result<MatrixView<'a, f32>, WireError> {
     let name = s.field.name();
     let data = s.f32()?;
     let [rows, cols] = *s.shape else {
@@ -353,11 +828,11 @@ fn matrix<'a>(
                 format!("{name} must have d ≥ 1 columns"),
             )
         }
-        Some(d) if cols as usize != d => {
+        Some((d, other)) if cols != d as u64 => {
             return fail(
                 ErrorCode::BadShape,
                 s.field,
-                format!("{name} has d = {cols} columns but targets have d = {d}"),
+                format!("{name} has d = {cols} columns but {other} have d = {d}"),
             )
         }
         _ => {}

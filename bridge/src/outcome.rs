@@ -63,3 +63,30 @@ pub struct RankOutcome {
     pub mode: ComputeMode,
     pub timings: Timings,
 }
+
+/// The answer to any request kind: the ranking, plus what only some kinds report.
+///
+/// Serialised (offline JSON) as the [`RankOutcome`]'s keys plus `kernel_residual` and
+/// `feature_rank` where present.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Answer {
+    #[serde(flatten)]
+    pub outcome: RankOutcome,
+    /// GP requests: the largest residual diagonal of the pivoted Cholesky factorisation of the
+    /// kernel over the request's (state, task) pairs, a bound on every kernel entry's error.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub kernel_residual: Option<f64>,
+    /// GP requests: the number of exact finite features (the factorisation's rank).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub feature_rank: Option<u32>,
+}
+
+impl From<RankOutcome> for Answer {
+    fn from(outcome: RankOutcome) -> Self {
+        Self {
+            outcome,
+            kernel_residual: None,
+            feature_rank: None,
+        }
+    }
+}

@@ -1,7 +1,8 @@
-//! An owned `rank` request, for Rust clients and the offline mode, and its encoding.
+//! Owned `rank`, `pool` and `gp` requests, for Rust clients, tests and the offline mode, and
+//! their encoding.
 
 use crate::sections::SectionWriter;
-use crate::view::Objective;
+use crate::view::{Kernel, Objective};
 use crate::wire::{FieldId, RequestHeader, RequestKind, PROTOCOL_VERSION, REQUEST_MAGIC};
 
 /// A row-major `rows × cols` f32 matrix.
@@ -146,5 +147,160 @@ impl RankRequest {
         header.sections = sections;
         header.n_sections = n_sections;
         (header, payload)
+    }
+}
+
+/// The importance-weight options of pool and GP requests; `None` leaves the choice to the
+/// selector.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct PoolOptions {
+    /// Temperature τ (default 1).
+    pub temperature: Option<f64>,
+    /// Proxy blocks kept per task, the heaviest first (0: all).
+    pub max_proxies: u32,
+}
+
+/// The kernel options of a GP request; `None` leaves the choice to the selector.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct GpOptions {
+    pub kernel: Kernel,
+    /// ℓ_s (default [`crate::view::DEFAULT_STATE_LENGTHSCALE`]).
+    pub state_lengthscale: Option<f64>,
+    /// ℓ_c (default [`crate::view::DEFAULT_TASK_LENGTHSCALE`]).
+    pub task_lengthscale: Option<f64>,
+}
+
+impl Default for GpOptions {
+    fn default() -> Self {
+        Self {
+            kernel: Kernel::Rbf,
+            state_lengthscale: None,
+            task_lengthscale: None,
+        }
+    }
+}
+
+/// The trajectory arrays shared by pool and GP requests (DESIGN.md §3).
+#[derive(Debug, Clone, PartialEq)]
+pub struct TrajectoryArrays {
+    /// `u32[S]`: trajectory of each pool state (non-decreasing).
+    pub pool_traj: Vec<u32>,
+    /// `u32[M]`: task of each trajectory.
+    pub traj_task: Vec<u32>,
+    /// `f32[M, T]`: Σ_t log π(a_t | s_t, c).
+    pub traj_loglik: OwnedMatrix,
+    /// `f32[T]`: μ (default uniform).
+    pub task_weights: Option<Vec<f32>>,
+}
+
+impl TrajectoryArrays {
+    fn push(&self, w: &mut SectionWriter) {
+        w.push_u32(FieldId::PoolTraj, &[self.pool_traj.len()], &self.pool_traj);
+        w.push_u32(FieldId::TrajTask, &[self.traj_task.len()], &self.traj_task);
+        let ll = &self.traj_loglik;
+        w.push_f32(FieldId::TrajLoglik, &[ll.rows, ll.cols], &ll.data);
+        if let Some(v) = &self.task_weights {
+            w.push_f32(FieldId::TaskWeights, &[v.len()], v);
+        }
+    }
+}
+
+fn finish(mut header: RequestHeader, w: SectionWriter) -> (RequestHeader, Vec<u64>) {
+    header.payload_bytes = w.payload_bytes();
+    let (payload, sections, n_sections) = w.finish();
+    header.sections = sections;
+    header.n_sections = n_sections;
+    (header, payload)
+}
+
+/// The pool request of DESIGN.md §3 with owned arrays.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PoolRequest {
+    /// `f32[T, S, d]` in row-major order: pool state `s` paired with task `c` at row `c·S + s`.
+    pub pool_embeddings: Vec<f32>,
+    /// `[T, S, d]`.
+    pub pool_shape: [usize; 3],
+    pub trajectories: TrajectoryArrays,
+    /// `f32[n_D, d]`; `None`: the default (every pool state with its own trajectory's task);
+    /// zero rows: explicitly empty.
+    pub conditioning: Option<OwnedMatrix>,
+    pub task_counts: Option<Vec<u32>>,
+    /// `n_tasks` is ignored: it is `pool_shape[0]`.
+    pub params: RequestParams,
+    pub pool: PoolOptions,
+}
+
+impl PoolRequest {
+    /// Header and payload words.
+    pub fn encode(&self, request_id: u64) -> (RequestHeader, Vec<u64>) {
+        let mut w = SectionWriter::new();
+        if let Some(c) = &self.conditioning {
+            w.push_f32(FieldId::Conditioning, &[c.rows, c.cols], &c.data);
+        }
+        if let Some(v) = &self.task_counts {
+            w.push_u32(FieldId::TaskCounts, &[v.len()], v);
+        }
+        w.push_f32(
+            FieldId::PoolEmbeddings,
+            &self.pool_shape,
+            &self.pool_embeddings,
+        );
+        self.trajectories.push(&mut w);
+        let mut header = self.params.header(request_id, self.pool_shape[0] as u32);
+        header.kind = RequestKind::Pool.code();
+        header.temperature = self.pool.temperature.unwrap_or(0.0);
+        header.max_proxies = self.pool.max_proxies;
+        finish(header, w)
+    }
+}
+
+/// The GP request of DESIGN.md §3 with owned arrays.
+#[derive(Debug, Clone, PartialEq)]
+pub struct GpRequest {
+    /// `f32[S, d_s]`.
+    pub pool_states: OwnedMatrix,
+    /// `f32[T, d_c]`.
+    pub task_features: OwnedMatrix,
+    pub trajectories: TrajectoryArrays,
+    /// `(f32[n_D, d_s], u32[n_D])`; `None`: the default pairing; zero rows: explicitly empty.
+    pub conditioning: Option<(OwnedMatrix, Vec<u32>)>,
+    pub task_counts: Option<Vec<u32>>,
+    /// `n_tasks` is ignored (it is `task_features.rows`), and so is `normalize`.
+    pub params: RequestParams,
+    pub pool: PoolOptions,
+    pub gp: GpOptions,
+}
+
+impl GpRequest {
+    /// Header and payload words.
+    pub fn encode(&self, request_id: u64) -> (RequestHeader, Vec<u64>) {
+        let mut w = SectionWriter::new();
+        if let Some(v) = &self.task_counts {
+            w.push_u32(FieldId::TaskCounts, &[v.len()], v);
+        }
+        self.trajectories.push(&mut w);
+        let s = &self.pool_states;
+        w.push_f32(FieldId::PoolStates, &[s.rows, s.cols], &s.data);
+        let f = &self.task_features;
+        w.push_f32(FieldId::TaskFeatures, &[f.rows, f.cols], &f.data);
+        if let Some((states, tasks)) = &self.conditioning {
+            w.push_f32(
+                FieldId::ConditioningStates,
+                &[states.rows, states.cols],
+                &states.data,
+            );
+            w.push_u32(FieldId::ConditioningTasks, &[tasks.len()], tasks);
+        }
+        let mut header = self
+            .params
+            .header(request_id, self.task_features.rows as u32);
+        header.kind = RequestKind::Gp.code();
+        header.normalize = 0;
+        header.temperature = self.pool.temperature.unwrap_or(0.0);
+        header.max_proxies = self.pool.max_proxies;
+        header.kernel = self.gp.kernel.code();
+        header.state_lengthscale = self.gp.state_lengthscale.unwrap_or(0.0);
+        header.task_lengthscale = self.gp.task_lengthscale.unwrap_or(0.0);
+        finish(header, w)
     }
 }

@@ -1,7 +1,7 @@
 //! Responses: an answer or an error, written by the selector and read by the Rust client.
 
 use crate::error::{fail, WireError};
-use crate::outcome::{ComputeMode, RankOutcome, RankedTask, TaskDiagnostics, Timings};
+use crate::outcome::{Answer, ComputeMode, RankOutcome, RankedTask, TaskDiagnostics, Timings};
 use crate::sections::{SectionTable, SectionWriter};
 use crate::wire::{
     ErrorCode, FieldId, ResponseHeader, MESSAGE_CAPACITY, PROTOCOL_VERSION, RESPONSE_MAGIC,
@@ -45,6 +45,27 @@ pub fn empty_success(request_id: u64) -> ResponseHeader {
 
 /// The header and payload words of a successful response.
 pub fn encode_outcome(request_id: u64, outcome: &RankOutcome) -> (ResponseHeader, Vec<u64>) {
+    encode_with(request_id, outcome, |_| {})
+}
+
+/// The header and payload words of a successful response to any kind: the outcome's sections
+/// plus the scalar sections `kernel_residual` (f64) and `feature_rank` (u32) where present.
+pub fn encode_answer(request_id: u64, answer: &Answer) -> (ResponseHeader, Vec<u64>) {
+    encode_with(request_id, &answer.outcome, |writer| {
+        if let Some(residual) = answer.kernel_residual {
+            writer.push_f64(FieldId::KernelResidual, &[], &[residual]);
+        }
+        if let Some(rank) = answer.feature_rank {
+            writer.push_u32(FieldId::FeatureRank, &[], &[rank]);
+        }
+    })
+}
+
+fn encode_with(
+    request_id: u64,
+    outcome: &RankOutcome,
+    extra: impl FnOnce(&mut SectionWriter),
+) -> (ResponseHeader, Vec<u64>) {
     let mut writer = SectionWriter::new();
     let n = outcome.ranking.len();
     let tasks: Vec<u32> = outcome.ranking.iter().map(|r| r.task).collect();
@@ -68,6 +89,7 @@ pub fn encode_outcome(request_id: u64, outcome: &RankOutcome) -> (ResponseHeader
     );
     let counts: Vec<u32> = outcome.diagnostics.iter().map(|d| d.n_targets).collect();
     writer.push_u32(FieldId::DiagTargetCount, &[t], &counts);
+    extra(&mut writer);
 
     let mut header = empty_header(request_id);
     header.mode = outcome.mode.code();
@@ -93,6 +115,12 @@ pub fn message_of(header: &ResponseHeader) -> String {
 
 /// Reads a response: `Ok(outcome)`, or the selector's error as `Err`.
 pub fn decode_response(header: &ResponseHeader, payload: &[u8]) -> Result<RankOutcome, WireError> {
+    decode_answer(header, payload).map(|a| a.outcome)
+}
+
+/// Reads a response with the sections only some kinds carry: `Ok(answer)`, or the selector's
+/// error as `Err`.
+pub fn decode_answer(header: &ResponseHeader, payload: &[u8]) -> Result<Answer, WireError> {
     if header.magic != RESPONSE_MAGIC {
         return fail(
             ErrorCode::BadMagic,
@@ -132,7 +160,32 @@ pub fn decode_response(header: &ResponseHeader, payload: &[u8]) -> Result<RankOu
             "diagnostic arrays differ in length",
         );
     }
-    Ok(RankOutcome {
+    let scalar_f64 = |field: FieldId| -> Result<Option<f64>, WireError> {
+        table
+            .get(field)
+            .map(|s| match s.f64()? {
+                [v] => Ok(*v),
+                _ => fail(
+                    ErrorCode::BadShape,
+                    field,
+                    format!("{} must be a scalar", field.name()),
+                ),
+            })
+            .transpose()
+    };
+    let kernel_residual = scalar_f64(FieldId::KernelResidual)?;
+    let feature_rank = table
+        .get(FieldId::FeatureRank)
+        .map(|s| match s.u32()? {
+            [v] => Ok(*v),
+            _ => fail(
+                ErrorCode::BadShape,
+                FieldId::FeatureRank,
+                "feature_rank must be a scalar",
+            ),
+        })
+        .transpose()?;
+    let outcome = RankOutcome {
         ranking: tasks
             .iter()
             .zip(scores)
@@ -153,5 +206,10 @@ pub fn decode_response(header: &ResponseHeader, payload: &[u8]) -> Result<RankOu
             compute_us: header.compute_seconds * 1e6,
             encode_us: header.encode_seconds * 1e6,
         },
+    };
+    Ok(Answer {
+        outcome,
+        kernel_residual,
+        feature_rank,
     })
 }

@@ -163,3 +163,193 @@ impl RankRequestView<'_> {
         self.block_task.len()
     }
 }
+
+/// Default state lengthscale ℓ_s of GP requests (the value notes/integrator.md found to work).
+pub const DEFAULT_STATE_LENGTHSCALE: f64 = 1.0;
+/// Default task lengthscale ℓ_c of GP requests.
+pub const DEFAULT_TASK_LENGTHSCALE: f64 = 0.6;
+
+/// The radial profile of each factor of a GP request's product kernel, as a function of the
+/// scaled distance r = ‖x − x'‖/ℓ.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Kernel {
+    /// exp(−r²/2).
+    Rbf,
+    /// (1 + √5 r + 5r²/3)·exp(−√5 r).
+    Matern52,
+}
+
+impl Kernel {
+    pub const ALL: [Kernel; 2] = [Kernel::Rbf, Kernel::Matern52];
+
+    /// The wire code of this kernel (header field `kernel`).
+    pub fn code(self) -> u32 {
+        match self {
+            Kernel::Rbf => 0,
+            Kernel::Matern52 => 1,
+        }
+    }
+
+    /// The kernel with wire code `code`, if any.
+    pub fn from_code(code: u32) -> Option<Self> {
+        Self::ALL.into_iter().find(|k| k.code() == code)
+    }
+
+    /// The lowercase name used in npz files and the Python client.
+    pub fn name(self) -> &'static str {
+        match self {
+            Kernel::Rbf => "rbf",
+            Kernel::Matern52 => "matern52",
+        }
+    }
+
+    /// The kernel called `name`, if any.
+    pub fn from_name(name: &str) -> Option<Self> {
+        Self::ALL.into_iter().find(|k| k.name() == name)
+    }
+}
+
+/// Parameters of the importance weights of pool and GP requests, already checked for range.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PoolParams {
+    /// Temperature τ of the log importance weights (finite, > 0; the wire's 0 reads as 1).
+    pub temperature: f64,
+    /// Proxy blocks kept per task, the heaviest first; `None` keeps all (the wire's 0).
+    pub max_proxies: Option<u32>,
+}
+
+impl Default for PoolParams {
+    fn default() -> Self {
+        Self {
+            temperature: 1.0,
+            max_proxies: None,
+        }
+    }
+}
+
+/// Kernel parameters of a GP request, already checked for range.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct GpParams {
+    pub kernel: Kernel,
+    /// ℓ_s (finite, > 0).
+    pub state_lengthscale: f64,
+    /// ℓ_c (finite, > 0).
+    pub task_lengthscale: f64,
+}
+
+impl Default for GpParams {
+    fn default() -> Self {
+        Self {
+            kernel: Kernel::Rbf,
+            state_lengthscale: DEFAULT_STATE_LENGTHSCALE,
+            task_lengthscale: DEFAULT_TASK_LENGTHSCALE,
+        }
+    }
+}
+
+/// The trajectory pool shared by pool and GP requests (DESIGN.md §3, "Pool request").
+///
+/// Invariants established by validation: `pool_traj` is non-decreasing, starts at 0 and steps
+/// by at most 1, so trajectory `i` owns a non-empty contiguous range of pool states and every
+/// trajectory `0..M` has one; `traj_task[i] < n_tasks`; `traj_loglik` is `M × n_tasks` and
+/// finite; `task_weights`, when present, has `n_tasks` finite entries `≥ 0` with a positive sum.
+#[derive(Debug, Clone, Copy)]
+pub struct TrajectoryPool<'a> {
+    /// `u32[S]`: trajectory of each pool state.
+    pub pool_traj: &'a [u32],
+    /// `u32[M]`: task each trajectory was demonstrated (or rolled out) for.
+    pub traj_task: &'a [u32],
+    /// `f32[M, T]`: Σ_t log π(a_t | s_t, c) of trajectory i under task c.
+    pub traj_loglik: MatrixView<'a, f32>,
+    /// `f32[T]`: target task distribution μ; `None` means uniform.
+    pub task_weights: Option<&'a [f32]>,
+}
+
+impl TrajectoryPool<'_> {
+    /// Number of pool states S.
+    pub fn n_states(&self) -> usize {
+        self.pool_traj.len()
+    }
+
+    /// Number of trajectories M.
+    pub fn n_trajectories(&self) -> usize {
+        self.traj_task.len()
+    }
+}
+
+/// A validated pool request (DESIGN.md §3), borrowed from its payload.
+///
+/// Invariants established by validation, besides those of [`TrajectoryPool`]:
+/// `pool_embeddings` is `n_tasks × S × d` with `d ≥ 1`, finite; `conditioning`, when present,
+/// has `d` columns (possibly zero rows) and is finite; `task_counts` has `n_tasks` entries.
+#[derive(Debug, Clone, Copy)]
+pub struct PoolRequestView<'a> {
+    pub params: RankParams,
+    pub pool: PoolParams,
+    /// `f32[T, S, d]` as a `(T·S) × d` matrix: row `c·S + s` is pool state `s` paired with task
+    /// `c`.
+    pub pool_embeddings: MatrixView<'a, f32>,
+    pub trajectories: TrajectoryPool<'a>,
+    /// `f32[n_D, d]`; `None` selects the default (every pool state paired with its own
+    /// trajectory's task); `Some` with zero rows is an explicitly empty conditioning set.
+    pub conditioning: Option<MatrixView<'a, f32>>,
+    /// `u32[T]`; `None` means zero demonstrations of every task.
+    pub task_counts: Option<&'a [u32]>,
+}
+
+impl<'a> PoolRequestView<'a> {
+    /// Embedding dimension d.
+    pub fn dim(&self) -> usize {
+        self.pool_embeddings.cols
+    }
+
+    /// Number of pool states S.
+    pub fn n_states(&self) -> usize {
+        self.trajectories.n_states()
+    }
+
+    /// The `S × d` embeddings of every pool state paired with task `c`.
+    pub fn task_embeddings(&self, c: usize) -> MatrixView<'a, f32> {
+        let s = self.n_states();
+        let d = self.dim();
+        MatrixView {
+            data: &self.pool_embeddings.data[c * s * d..(c + 1) * s * d],
+            rows: s,
+            cols: d,
+        }
+    }
+}
+
+/// Explicit conditioning pairs of a GP request: states and the task each is paired with.
+#[derive(Debug, Clone, Copy)]
+pub struct ConditioningPairs<'a> {
+    /// `f32[n_D, d_s]`.
+    pub states: MatrixView<'a, f32>,
+    /// `u32[n_D]`, each `< n_tasks`.
+    pub tasks: &'a [u32],
+}
+
+/// A validated GP request (DESIGN.md §3), borrowed from its payload.
+///
+/// Invariants established by validation, besides those of [`TrajectoryPool`]: `pool_states`
+/// is `S × d_s` with `d_s ≥ 1`, `task_features` is `n_tasks × d_c` with `d_c ≥ 1`, both finite;
+/// `conditioning`, when present, has `d_s` columns, one task id `< n_tasks` per row, finite
+/// values; `task_counts` has `n_tasks` entries.
+#[derive(Debug, Clone, Copy)]
+pub struct GpRequestView<'a> {
+    /// `normalize` is read from the header but ignored: the GP kernel is never normalised.
+    pub params: RankParams,
+    pub pool: PoolParams,
+    pub gp: GpParams,
+    /// `f32[S, d_s]`: the raw pool states.
+    pub pool_states: MatrixView<'a, f32>,
+    /// `f32[T, d_c]`: the features f_c of each task.
+    pub task_features: MatrixView<'a, f32>,
+    pub trajectories: TrajectoryPool<'a>,
+    /// `None` selects the default (every pool state paired with its own trajectory's task);
+    /// `Some` with zero rows is an explicitly empty conditioning set.
+    pub conditioning: Option<ConditioningPairs<'a>>,
+    /// `u32[T]`; `None` means zero demonstrations of every task.
+    pub task_counts: Option<&'a [u32]>,
+}

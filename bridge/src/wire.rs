@@ -81,7 +81,14 @@ pub struct RequestHeader {
     pub max_proxies: u32,
     /// Number of used entries of `sections`.
     pub n_sections: u32,
-    pub reserved: u32,
+    /// A [`crate::view::Kernel`] code (GP requests; rbf 0, matern52 1).
+    pub kernel: u32,
+    /// State lengthscale ℓ_s of the GP kernel; 0 selects
+    /// [`crate::view::DEFAULT_STATE_LENGTHSCALE`].
+    pub state_lengthscale: f64,
+    /// Task lengthscale ℓ_c of the GP kernel; 0 selects
+    /// [`crate::view::DEFAULT_TASK_LENGTHSCALE`].
+    pub task_lengthscale: f64,
     /// Bytes of the payload the client filled (at most the loaned slice's bytes).
     pub payload_bytes: u64,
     pub sections: [SectionEntry; MAX_SECTIONS],
@@ -162,14 +169,27 @@ pub enum RequestKind {
     /// Checks the envelope and the section table, does no math and answers with an empty
     /// success: a health check, and the probe of the transport benchmark.
     Ping,
+    /// The pool request of DESIGN.md §3: embeddings of a pool of trajectories re-paired with
+    /// every task; the selector computes the importance weights and reduces it to a `rank`.
+    Pool,
+    /// The GP request of DESIGN.md §3: raw pool states and task features with an explicit
+    /// product kernel (AMF-GP).
+    Gp,
 }
 
 impl RequestKind {
-    pub const ALL: [RequestKind; 2] = [RequestKind::Rank, RequestKind::Ping];
+    pub const ALL: [RequestKind; 4] = [
+        RequestKind::Rank,
+        RequestKind::Ping,
+        RequestKind::Pool,
+        RequestKind::Gp,
+    ];
     pub fn code(self) -> u32 {
         match self {
             RequestKind::Rank => 1,
             RequestKind::Ping => 2,
+            RequestKind::Pool => 3,
+            RequestKind::Gp => 4,
         }
     }
     pub fn from_code(code: u32) -> Option<Self> {
@@ -179,7 +199,12 @@ impl RequestKind {
         match self {
             RequestKind::Rank => "rank",
             RequestKind::Ping => "ping",
+            RequestKind::Pool => "pool",
+            RequestKind::Gp => "gp",
         }
+    }
+    pub fn from_name(name: &str) -> Option<Self> {
+        Self::ALL.into_iter().find(|k| k.name() == name)
     }
 }
 
@@ -215,6 +240,16 @@ field_ids! {
     BlockTask = 7, "block_task";
     BlockWeight = 8, "block_weight";
     TaskCounts = 9, "task_counts";
+    // Request arrays of pool and GP requests.
+    PoolEmbeddings = 10, "pool_embeddings";
+    PoolTraj = 11, "pool_traj";
+    TrajTask = 12, "traj_task";
+    TrajLoglik = 13, "traj_loglik";
+    TaskWeights = 14, "task_weights";
+    PoolStates = 15, "pool_states";
+    TaskFeatures = 16, "task_features";
+    ConditioningStates = 17, "conditioning_states";
+    ConditioningTasks = 18, "conditioning_tasks";
     // Response arrays.
     RankingTask = 32, "ranking_task";
     RankingScore = 33, "ranking_score";
@@ -222,6 +257,8 @@ field_ids! {
     DiagMeanVariance = 35, "diag_mean_variance";
     DiagEffectiveSampleSize = 36, "diag_effective_sample_size";
     DiagTargetCount = 37, "diag_target_count";
+    KernelResidual = 38, "kernel_residual";
+    FeatureRank = 39, "feature_rank";
     // Header fields and parameters, named by errors.
     Header = 64, "header";
     Payload = 65, "payload";
@@ -235,6 +272,9 @@ field_ids! {
     NTasks = 73, "n_tasks";
     Temperature = 74, "temperature";
     MaxProxies = 75, "max_proxies";
+    KernelParam = 76, "kernel";
+    StateLengthscale = 77, "state_lengthscale";
+    TaskLengthscale = 78, "task_lengthscale";
 }
 
 macro_rules! error_codes {

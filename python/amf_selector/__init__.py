@@ -19,6 +19,10 @@ Start a selector with ``amf-selector serve --instance NAME``, then::
         )
     print(ranking.summary())
 
+:meth:`Client.rank_pool` sends a pool of trajectories instead (the selector computes the
+importance weights), and :meth:`Client.rank_gp` raw states and task features with an explicit
+RBF or Matern-5/2 kernel (AMF-GP).
+
 The same request can be stored with :func:`save_request` and ranked offline with
 ``amf-selector rank --input request.npz --output ranking.json`` (read back with
 :func:`load_ranking`).
@@ -34,12 +38,13 @@ from .errors import (
 )
 from .npz import load_request, save_request
 from .result import Ranking, TaskDiagnostics, load_ranking
-from .wire import Objective
+from .wire import Kernel, Objective
 
 __version__ = "0.1.0"
 
 __all__ = [
     "Client",
+    "Kernel",
     "Objective",
     "ProtocolError",
     "Ranking",

@@ -1,6 +1,7 @@
-"""The one encoder and decoder of ``rank`` requests, shared by every client path.
+"""The one encoder and decoder of ``rank``, ``pool`` and ``gp`` requests, shared by every client.
 
-:meth:`amf_selector.Client.rank`, :meth:`amf_selector.Client.loan` and the npz helpers all go
+:meth:`amf_selector.Client.rank`, :meth:`~amf_selector.Client.rank_pool`,
+:meth:`~amf_selector.Client.rank_gp`, :meth:`amf_selector.Client.loan` and the npz helpers all go
 through this module: input checking (what cannot be encoded at all is refused here; everything
 else is left to the selector's validation), the section layout, the header, and the decoding of
 responses. Nothing here touches iceoryx2; the client hands in raw addresses.
@@ -19,6 +20,7 @@ import numpy as np
 from .errors import ProtocolError, RequestRejected
 from .result import Ranking, TaskDiagnostics
 from .wire import (
+    KIND_SECTIONS,
     MAX_NDIM,
     MAX_SECTIONS,
     PAYLOAD_WORD_BYTES,
@@ -29,6 +31,7 @@ from .wire import (
     DType,
     ErrorCode,
     Field,
+    Kernel,
     Kind,
     Mode,
     Objective,
@@ -41,11 +44,27 @@ from .wire import (
 U32_LIMIT = 1 << 32
 U64_LIMIT = 1 << 64
 
-#: Request array names in payload order.
+#: Array names of a ``rank`` request in payload order.
 ARRAY_NAMES: tuple[str, ...] = tuple(spec.field.wire_name for spec in REQUEST_SECTIONS)
-#: Arrays every request must carry.
+#: Arrays every ``rank`` request must carry.
 REQUIRED_ARRAYS: tuple[str, ...] = ("targets", "candidates", "candidate_block", "block_task")
-_SPECS: dict[str, SectionSpec] = {spec.field.wire_name: spec for spec in REQUEST_SECTIONS}
+#: Array names of each kind in payload order.
+KIND_ARRAY_NAMES: dict[Kind, tuple[str, ...]] = {
+    kind: tuple(spec.field.wire_name for spec in specs) for kind, specs in KIND_SECTIONS.items()
+}
+#: Arrays every request of each kind must carry.
+KIND_REQUIRED: dict[Kind, tuple[str, ...]] = {
+    Kind.RANK: REQUIRED_ARRAYS,
+    Kind.POOL: ("pool_embeddings", "pool_traj", "traj_task", "traj_loglik"),
+    Kind.GP: ("pool_states", "task_features", "pool_traj", "traj_task", "traj_loglik"),
+}
+#: Every request array name of any kind (names are shared only where the contract is).
+ALL_ARRAY_NAMES: tuple[str, ...] = tuple(
+    dict.fromkeys(name for names in KIND_ARRAY_NAMES.values() for name in names)
+)
+_SPECS: dict[str, SectionSpec] = {
+    spec.field.wire_name: spec for specs in KIND_SECTIONS.values() for spec in specs
+}
 
 _SHAPE_TEXT = {
     "conditioning": "(n_D, d)",
@@ -57,6 +76,15 @@ _SHAPE_TEXT = {
     "block_task": "(K,)",
     "block_weight": "(K,)",
     "task_counts": "(T,)",
+    "pool_embeddings": "(T, S, d)",
+    "pool_traj": "(S,)",
+    "traj_task": "(M,)",
+    "traj_loglik": "(M, T)",
+    "task_weights": "(T,)",
+    "pool_states": "(S, d_s)",
+    "task_features": "(T, d_c)",
+    "conditioning_states": "(n_D, d_s)",
+    "conditioning_tasks": "(n_D,)",
 }
 
 
@@ -139,39 +167,108 @@ def as_array(name: str, value: Any) -> np.ndarray:
     return array
 
 
-def prepare_arrays(fields: Mapping[str, Any]) -> dict[str, np.ndarray]:
+def prepare_arrays(fields: Mapping[str, Any], kind: Kind = Kind.RANK) -> dict[str, np.ndarray]:
     """Check every given array (``None`` means absent) and the presence of required ones.
 
     Parameters
     ----------
     fields : mapping of str to array_like or None
         Request arrays by field name.
+    kind : Kind, optional
+        The request kind whose arrays these are (default ``Kind.RANK``).
 
     Returns
     -------
     dict of str to numpy.ndarray
-        The present arrays, in payload order. An empty ``conditioning`` counts as absent.
+        The present arrays, in payload order. For ``rank`` requests an empty ``conditioning``
+        counts as absent; for pool and GP requests an empty conditioning set is sent as such
+        (explicitly empty, unlike an absent one, which selects the default pairing).
 
     Raises
     ------
     TypeError, ValueError
         As :func:`as_array`, or when a required array is missing or a name is unknown.
     """
-    unknown = set(fields) - set(ARRAY_NAMES)
+    names = KIND_ARRAY_NAMES[kind]
+    unknown = set(fields) - set(names)
     if unknown:
-        raise TypeError(f"unknown request arrays: {sorted(unknown)}; known are {ARRAY_NAMES}")
+        raise TypeError(
+            f"unknown {kind.wire_name} request arrays: {sorted(unknown)}; known are {names}"
+        )
     arrays: dict[str, np.ndarray] = {}
-    for name in ARRAY_NAMES:
+    for name in names:
         value = fields.get(name)
         if value is None:
-            if name in REQUIRED_ARRAYS:
+            if name in KIND_REQUIRED[kind]:
                 raise ValueError(f"{name} is required: a {expected_text(name)}")
             continue
         array = as_array(name, value)
-        if name == "conditioning" and array.shape[0] == 0:
+        if kind is Kind.RANK and name == "conditioning" and array.shape[0] == 0:
             continue
         arrays[name] = array
     return arrays
+
+
+def _empty_rows(value: Any, cols: int) -> Any:
+    """Return an empty conditioning input of any shape as ``(0, cols)`` (explicitly empty)."""
+    if value is None:
+        return None
+    array = np.asarray(value)
+    return np.empty((0, cols), dtype=np.float32) if array.size == 0 else value
+
+
+def prepare_pool_arrays(fields: Mapping[str, Any]) -> tuple[dict[str, np.ndarray], int]:
+    """Check the arrays of a pool request and return them with the task count T.
+
+    An empty ``conditioning`` of any shape is sent as ``(0, d)``: an explicitly empty
+    conditioning set (``None`` selects the default pairing).
+
+    Raises
+    ------
+    TypeError, ValueError
+        As :func:`prepare_arrays`.
+    """
+    fields = dict(fields)
+    embeddings = fields.get("pool_embeddings")
+    if embeddings is not None:
+        embeddings = fields["pool_embeddings"] = as_array("pool_embeddings", embeddings)
+        fields["conditioning"] = _empty_rows(fields.get("conditioning"), embeddings.shape[2])
+    arrays = prepare_arrays(fields, Kind.POOL)
+    return arrays, int(arrays["pool_embeddings"].shape[0])
+
+
+def prepare_gp_arrays(fields: Mapping[str, Any]) -> tuple[dict[str, np.ndarray], int]:
+    """Check the arrays of a GP request and return them with the task count T.
+
+    ``conditioning_states`` and ``conditioning_tasks`` go together; empty ones of any shape are
+    sent as ``(0, d_s)`` and ``(0,)``: an explicitly empty conditioning set (``None`` for both
+    selects the default pairing).
+
+    Raises
+    ------
+    TypeError, ValueError
+        As :func:`prepare_arrays`, or when only one of the two conditioning arrays is given.
+    """
+    fields = dict(fields)
+    states, tasks = fields.get("conditioning_states"), fields.get("conditioning_tasks")
+    if (states is None) != (tasks is None):
+        given, missing = (
+            ("conditioning_states", "conditioning_tasks")
+            if tasks is None
+            else ("conditioning_tasks", "conditioning_states")
+        )
+        raise ValueError(
+            f"{given} needs {missing}: a conditioning pair is a state and the task it was "
+            "demonstrated for (pass both, or neither for the default pairing)"
+        )
+    pool_states = fields.get("pool_states")
+    if pool_states is not None and states is not None:
+        pool_states = fields["pool_states"] = as_array("pool_states", pool_states)
+        fields["conditioning_states"] = _empty_rows(states, pool_states.shape[1])
+        if np.asarray(tasks).size == 0:
+            fields["conditioning_tasks"] = np.empty(0, dtype=np.uint32)
+    arrays = prepare_arrays(fields, Kind.GP)
+    return arrays, int(arrays["task_features"].shape[0])
 
 
 def default_n_tasks(arrays: Mapping[str, np.ndarray]) -> int:
@@ -192,9 +289,11 @@ def default_n_tasks(arrays: Mapping[str, np.ndarray]) -> int:
 
 @dataclass(frozen=True)
 class RankParams:
-    """Scalar parameters of a ``rank`` request, as they go on the wire.
+    """Scalar parameters of a request, as they go on the wire.
 
-    ``noise_var``/``prior_var`` of 0 select the selector's configured defaults.
+    ``noise_var``/``prior_var`` of 0 select the selector's configured defaults; so do
+    ``temperature`` (1), ``max_proxies`` (all) and the lengthscales (1.0 and 0.6) of 0, which
+    ``rank`` requests leave there.
     """
 
     objective: Objective
@@ -204,6 +303,11 @@ class RankParams:
     batch_size: int
     seed: int
     n_tasks: int
+    temperature: float = 0.0
+    max_proxies: int = 0
+    kernel: Kernel = Kernel.RBF
+    state_lengthscale: float = 0.0
+    task_lengthscale: float = 0.0
 
 
 def check_int(name: str, value: Any, low: int, limit: int) -> int:
@@ -228,6 +332,14 @@ def _check_variance(name: str, value: Any) -> float:
     return number
 
 
+def _check_kernel(kernel: Any) -> Kernel:
+    if isinstance(kernel, Kernel):
+        return kernel
+    if isinstance(kernel, str):
+        return Kernel(Kernel.from_name(kernel))
+    raise TypeError(f"kernel must be a str; got {type(kernel).__name__}")
+
+
 def make_params(
     *,
     objective: str | Objective = "amf",
@@ -237,11 +349,17 @@ def make_params(
     batch_size: int = 1,
     seed: int = 0,
     n_tasks: int,
+    temperature: float | None = None,
+    max_proxies: int = 0,
+    kernel: str | Kernel = "rbf",
+    state_lengthscale: float | None = None,
+    task_lengthscale: float | None = None,
 ) -> RankParams:
     """Check that the scalar parameters can be encoded and return them.
 
     Ranges that the wire can express (a negative ``noise_var``, a ``batch_size`` above the
-    selector's limit) are left to the selector.
+    selector's limit, a negative ``temperature``) are left to the selector. ``None`` selects the
+    selector's default; 0 cannot be sent for the float parameters (it means the default).
 
     Raises
     ------
@@ -264,6 +382,11 @@ def make_params(
         batch_size=check_int("batch_size", batch_size, 1, U32_LIMIT),
         seed=check_int("seed", seed, 0, U64_LIMIT),
         n_tasks=check_int("n_tasks", n_tasks, 0, U32_LIMIT),
+        temperature=_check_variance("temperature", temperature),
+        max_proxies=check_int("max_proxies", max_proxies, 0, U32_LIMIT),
+        kernel=_check_kernel(kernel),
+        state_lengthscale=_check_variance("state_lengthscale", state_lengthscale),
+        task_lengthscale=_check_variance("task_lengthscale", task_lengthscale),
     )
 
 
@@ -307,13 +430,15 @@ class Layout:
         return any(section.name == name for section in self.sections)
 
 
-def plan_layout(shapes: Mapping[str, tuple[int, ...]]) -> Layout:
+def plan_layout(shapes: Mapping[str, tuple[int, ...]], kind: Kind = Kind.RANK) -> Layout:
     """Lay out the present arrays in payload order, each at the next multiple of 64 bytes.
 
     Parameters
     ----------
     shapes : mapping of str to tuple of int
         The shape of each present array by field name.
+    kind : Kind, optional
+        The request kind, whose arrays and payload order apply (default ``Kind.RANK``).
 
     Returns
     -------
@@ -322,7 +447,7 @@ def plan_layout(shapes: Mapping[str, tuple[int, ...]]) -> Layout:
     """
     sections: list[Section] = []
     end = 0
-    for spec in REQUEST_SECTIONS:
+    for spec in KIND_SECTIONS.get(kind, REQUEST_SECTIONS):
         name = spec.field.wire_name
         shape = shapes.get(name)
         if shape is None:
@@ -354,12 +479,15 @@ def write_header(
     header.noise_var = params.noise_var
     header.prior_var = params.prior_var
     header.seed = params.seed
-    header.temperature = 0.0
+    header.temperature = params.temperature
     header.batch_size = params.batch_size
     header.n_tasks = params.n_tasks
     header.normalize = 1 if params.normalize else 0
-    header.max_proxies = 0
+    header.max_proxies = params.max_proxies
     header.n_sections = len(layout.sections)
+    header.kernel = int(params.kernel)
+    header.state_lengthscale = params.state_lengthscale
+    header.task_lengthscale = params.task_lengthscale
     header.payload_bytes = layout.payload_bytes
     for entry, section in zip(header.sections, layout.sections, strict=False):
         entry.field = int(section.field)
@@ -543,6 +671,19 @@ def decode_response(
     picks = take(Field.PICKS, DType.U32)
     if tasks.shape != scores.shape:
         raise ProtocolError(f"ranking has {tasks.size} tasks but {scores.size} scores")
+
+    def scalar(field: Field, dtype: DType) -> float | int | None:
+        array = arrays.get(field)
+        if array is None:
+            return None
+        if array.dtype != dtype.numpy or array.ndim != 0:
+            raise ProtocolError(
+                f"response section {field.wire_name} is not a 0-d {dtype.wire_name}"
+            )
+        return array[()].item()
+
+    residual = scalar(Field.KERNEL_RESIDUAL, DType.F64)
+    rank = scalar(Field.FEATURE_RANK, DType.U32)
     variance = take(Field.DIAG_MEAN_VARIANCE, DType.F64)
     ess = take(Field.DIAG_EFFECTIVE_SAMPLE_SIZE, DType.F64)
     counts = take(Field.DIAG_TARGET_COUNT, DType.U32)
@@ -567,9 +708,11 @@ def decode_response(
             "round_trip": float(round_trip),
         },
         request_id=int(request_id),
+        kernel_residual=math.nan if residual is None else float(residual),
+        feature_rank=None if rank is None else int(rank),
     )
 
 
 def spec(name: str) -> SectionSpec:
-    """Return the wire contract (dtype, dimensions) of request array ``name``."""
+    """Return the wire contract (dtype, dimensions) of request array ``name`` (any kind)."""
     return _SPECS[name]

@@ -276,7 +276,7 @@ class Client:
             try:
                 header = response.user_header().contents
                 available = int(response.header.number_of_elements) * PAYLOAD_WORD_BYTES
-                decode = enc.decode_response if kind is Kind.RANK else enc.decode_ack
+                decode = enc.decode_ack if kind is Kind.PING else enc.decode_response
                 return decode(
                     header,
                     response.payload_ptr,
@@ -438,7 +438,13 @@ class Client:
             seed=seed,
             n_tasks=enc.default_n_tasks(arrays) if n_tasks is None else n_tasks,
         )
-        layout = enc.plan_layout({name: array.shape for name, array in arrays.items()})
+        return self._request(arrays, params, Kind.RANK)
+
+    def _request(
+        self, arrays: dict[str, np.ndarray], params: enc.RankParams, kind: Kind
+    ) -> Ranking:
+        """Lay out checked arrays, copy them into a loan, send and decode the answer."""
+        layout = enc.plan_layout({name: array.shape for name, array in arrays.items()}, kind)
         with self._lock:
             self._check_open()
             uninit = self._loan(layout)
@@ -448,8 +454,213 @@ class Client:
             except BaseException:
                 uninit.delete()
                 raise
-            ranking: Ranking = self._send(uninit, layout, params)
+            ranking: Ranking = self._send(uninit, layout, params, kind)
             return ranking
+
+    def rank_pool(
+        self,
+        *,
+        pool_embeddings: Any,
+        pool_traj: Any,
+        traj_task: Any,
+        traj_loglik: Any,
+        task_weights: Any = None,
+        conditioning: Any = None,
+        task_counts: Any = None,
+        objective: str | Objective = "amf",
+        noise_var: float | None = None,
+        prior_var: float | None = None,
+        normalize: bool = True,
+        batch_size: int = 1,
+        seed: int = 0,
+        temperature: float = 1.0,
+        max_proxies: int = 0,
+    ) -> Ranking:
+        """Rank tasks from a pool of trajectories; the selector computes the importance weights.
+
+        The pool request of DESIGN.md section 3. With M trajectories (L_i states each) and
+        T tasks, the selector weighs trajectory i for task c by the self-normalised importance
+        weight ``w_i(c) = softmax_i(temperature * (traj_loglik[i, c] -
+        traj_loglik[i, traj_task[i]]))`` (in log space), uses every pool state s paired with
+        every task c as a target row with weight ``task_weights[c] * w_traj(s)(c) / L_traj(s)``,
+        and every trajectory j re-paired with task c' as a proxy block of c' with weight
+        ``w_j(c')`` (the ``max_proxies`` heaviest, renormalised). Then it ranks as :meth:`rank`
+        does. Arrays follow the conversion rules of :meth:`rank`.
+
+        Parameters
+        ----------
+        pool_embeddings : array_like, shape (T, S, d)
+            Embedding of pool state s paired with task c at ``[c, s]``.
+        pool_traj : array_like of int, shape (S,)
+            Trajectory of each pool state: non-decreasing, every trajectory ``0 .. M-1`` with
+            at least one state.
+        traj_task : array_like of int, shape (M,)
+            Task each trajectory was demonstrated (or rolled out) for.
+        traj_loglik : array_like, shape (M, T)
+            ``sum_t log pi(a_t | s_t, c)`` of each trajectory under each task (finite).
+        task_weights : array_like, shape (T,), optional
+            Target task distribution mu (non-negative, not all 0; normalised). Default uniform.
+        conditioning : array_like, shape (n_D, d), optional
+            Embeddings of states already demonstrated. ``None`` (default): every pool state
+            paired with its own trajectory's task (the pool holds the demonstrations so far).
+            An empty array: no conditioning at all (a cold start from policy rollouts).
+        task_counts : array_like of int, shape (T,), optional
+            Demonstrations per task so far (used by ``rebalance``).
+        objective, noise_var, prior_var, normalize, batch_size, seed
+            As in :meth:`rank` (``normalize`` divides by the mean squared norm of all T*S
+            pool rows).
+        temperature : float, optional
+            Temperature tau of the log importance weights (default 1; > 0; smaller flattens
+            the weights, larger sharpens them).
+        max_proxies : int, optional
+            Proxy blocks kept per task, the heaviest first (ties: the smaller trajectory id);
+            0 (default) keeps all.
+
+        Returns
+        -------
+        Ranking
+            As :meth:`rank`; ``diagnostics.effective_sample_size[c]`` is
+            ``1 / sum_i w_i(c)**2``.
+
+        Raises
+        ------
+        ValueError, TypeError
+            If an argument cannot be encoded; the message names it.
+        RequestRejected
+            If the selector refused the request (NaN log-likelihoods, pool_traj not
+            non-decreasing, ids out of range, shapes that disagree, negative task weights,
+            limits); ``field`` names the offending array or parameter.
+        SelectorTimeout, SelectorNotRunning, ProtocolError
+            As :meth:`rank`.
+        """
+        arrays, n_tasks = enc.prepare_pool_arrays(
+            {
+                "pool_embeddings": pool_embeddings,
+                "pool_traj": pool_traj,
+                "traj_task": traj_task,
+                "traj_loglik": traj_loglik,
+                "task_weights": task_weights,
+                "conditioning": conditioning,
+                "task_counts": task_counts,
+            }
+        )
+        params = enc.make_params(
+            objective=objective,
+            noise_var=noise_var,
+            prior_var=prior_var,
+            normalize=normalize,
+            batch_size=batch_size,
+            seed=seed,
+            n_tasks=n_tasks,
+            temperature=temperature,
+            max_proxies=max_proxies,
+        )
+        return self._request(arrays, params, Kind.POOL)
+
+    def rank_gp(
+        self,
+        *,
+        pool_states: Any,
+        task_features: Any,
+        pool_traj: Any,
+        traj_task: Any,
+        traj_loglik: Any,
+        task_weights: Any = None,
+        conditioning_states: Any = None,
+        conditioning_tasks: Any = None,
+        task_counts: Any = None,
+        kernel: str = "rbf",
+        state_lengthscale: float = 1.0,
+        task_lengthscale: float = 0.6,
+        objective: str | Objective = "amf",
+        noise_var: float | None = None,
+        prior_var: float | None = None,
+        batch_size: int = 1,
+        seed: int = 0,
+        temperature: float = 1.0,
+        max_proxies: int = 0,
+    ) -> Ranking:
+        """Rank tasks with AMF-GP: an explicit kernel on raw states and task features.
+
+        The GP request of DESIGN.md section 3: the pool request of :meth:`rank_pool` (same
+        importance weights, targets and proxy blocks) with the product kernel
+
+            k((s, c), (s', c')) = prior_var * k_s(|s - s'| / state_lengthscale)
+                                            * k_c(|f_c - f_c'| / task_lengthscale)
+
+        where ``f_c = task_features[c]`` and both factors use ``kernel``: ``"rbf"``
+        ``exp(-r**2 / 2)`` or ``"matern52"`` ``(1 + sqrt(5) r + 5 r**2 / 3) exp(-sqrt(5) r)``.
+        The kernel is never normalised (there is no ``normalize``). The selector computes exact
+        finite features of this kernel over every (state, task) pair involved by pivoted
+        Cholesky, to a residual of at most 1e-10 * prior_var (reported as
+        ``Ranking.kernel_residual``, with ``Ranking.feature_rank``).
+
+        Parameters
+        ----------
+        pool_states : array_like, shape (S, d_s)
+            The raw pool states.
+        task_features : array_like, shape (T, d_c)
+            Features of each task (e.g. goal positions).
+        pool_traj, traj_task, traj_loglik, task_weights, task_counts
+            As in :meth:`rank_pool`.
+        conditioning_states : array_like, shape (n_D, d_s), optional
+            States already demonstrated, with ``conditioning_tasks``.
+        conditioning_tasks : array_like of int, shape (n_D,), optional
+            The task each conditioning state was demonstrated for. Both ``None`` (default):
+            every pool state paired with its own trajectory's task; both empty: no conditioning
+            at all (a cold start from policy rollouts).
+        kernel : {"rbf", "matern52"}, optional
+            The radial profile of both kernel factors (default ``"rbf"``).
+        state_lengthscale, task_lengthscale : float, optional
+            Lengthscales l_s (default 1.0) and l_c (default 0.6), > 0.
+        objective, noise_var, prior_var, batch_size, seed
+            As in :meth:`rank`.
+        temperature, max_proxies
+            As in :meth:`rank_pool`.
+
+        Returns
+        -------
+        Ranking
+            As :meth:`rank_pool`, with ``kernel_residual`` and ``feature_rank`` set.
+
+        Raises
+        ------
+        ValueError, TypeError
+            If an argument cannot be encoded (including only one of the two conditioning
+            arrays); the message names it.
+        RequestRejected
+            As :meth:`rank_pool`; ``field`` names the offending array or parameter.
+        SelectorTimeout, SelectorNotRunning, ProtocolError
+            As :meth:`rank`.
+        """
+        arrays, n_tasks = enc.prepare_gp_arrays(
+            {
+                "pool_states": pool_states,
+                "task_features": task_features,
+                "pool_traj": pool_traj,
+                "traj_task": traj_task,
+                "traj_loglik": traj_loglik,
+                "task_weights": task_weights,
+                "conditioning_states": conditioning_states,
+                "conditioning_tasks": conditioning_tasks,
+                "task_counts": task_counts,
+            }
+        )
+        params = enc.make_params(
+            objective=objective,
+            noise_var=noise_var,
+            prior_var=prior_var,
+            normalize=False,
+            batch_size=batch_size,
+            seed=seed,
+            n_tasks=n_tasks,
+            temperature=temperature,
+            max_proxies=max_proxies,
+            kernel=kernel,
+            state_lengthscale=state_lengthscale,
+            task_lengthscale=task_lengthscale,
+        )
+        return self._request(arrays, params, Kind.GP)
 
     def loan(
         self,

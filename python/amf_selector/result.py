@@ -23,7 +23,8 @@ class TaskDiagnostics:
         Mean posterior variance (before any pick) of the task's target rows; NaN if the task has
         none or the request carried no ``target_tasks``.
     effective_sample_size : numpy.ndarray of float64, shape (T,)
-        Effective sample size of the task's importance weights; NaN for generic requests.
+        Effective sample size ``1 / sum_i w_i(c)**2`` of the task's importance weights over the
+        pool's trajectories (pool and GP requests; between 1 and M); NaN for generic requests.
     n_targets : numpy.ndarray of uint32, shape (T,)
         Number of target rows of the task (0 without ``target_tasks``).
     """
@@ -39,7 +40,7 @@ class TaskDiagnostics:
 
 @dataclass(frozen=True, eq=False)
 class Ranking:
-    """The selector's answer to a ``rank`` request.
+    """The selector's answer to a ``rank``, ``pool`` or ``gp`` request.
 
     Attributes
     ----------
@@ -59,6 +60,13 @@ class Ranking:
         ``round_trip`` (send to receipt, measured by the client).
     request_id : int
         The id the client gave the request.
+    kernel_residual : float
+        GP requests: the largest residual diagonal of the pivoted Cholesky factorisation of the
+        kernel over the request's (state, task) pairs, which bounds the error of every kernel
+        entry the selector used (it stops at 1e-10 * prior_var). NaN for other kinds.
+    feature_rank : int or None
+        GP requests: the number of exact finite kernel features (the factorisation's rank).
+        None for other kinds.
     """
 
     tasks: np.ndarray
@@ -68,6 +76,8 @@ class Ranking:
     mode: str = "exact"
     timings: dict[str, float] = field(default_factory=dict)
     request_id: int = 0
+    kernel_residual: float = math.nan
+    feature_rank: int | None = None
 
     @property
     def ranking(self) -> list[tuple[int, float]]:
@@ -121,6 +131,17 @@ class Ranking:
         if hidden > 0:
             lines.append(f"... {hidden} more tasks")
         lines.append(f"picks: {self.picks.tolist()}")
+        ess = diag.effective_sample_size
+        if ess.size and not np.all(np.isnan(ess)):
+            lines.append(
+                "effective sample size per task: "
+                + ", ".join(f"{float(e):.3g}" for e in ess[: max_rows or ess.size])
+                + (" ..." if max_rows is not None and ess.size > max_rows else "")
+            )
+        if self.feature_rank is not None:
+            lines.append(
+                f"kernel features: rank {self.feature_rank}, residual {self.kernel_residual:.3g}"
+            )
         if self.timings:
             parts = ", ".join(f"{k} {v * 1e3:.3f} ms" for k, v in self.timings.items())
             lines.append(f"timings: {parts} (mode {self.mode})")
@@ -144,6 +165,10 @@ class Ranking:
     def to_dict(self) -> dict[str, Any]:
         """Return the answer in the JSON shape of the offline mode (``amf-selector rank``)."""
         diag = self.diagnostics
+        extra: dict[str, Any] = {}
+        if self.feature_rank is not None:
+            extra["kernel_residual"] = _json_float(self.kernel_residual)
+            extra["feature_rank"] = self.feature_rank
         return {
             "ranking": [{"task": t, "score": s} for t, s in self.ranking],
             "picks": self.picks.tolist(),
@@ -159,6 +184,7 @@ class Ranking:
             "mode": self.mode,
             "timings": dict(self.timings),
             "request_id": self.request_id,
+            **extra,
         }
 
     @classmethod
@@ -198,6 +224,8 @@ class Ranking:
             mode=str(data.get("mode", "exact")),
             timings=timings,
             request_id=int(data.get("request_id", 0)),
+            kernel_residual=_from_json_float(data.get("kernel_residual")),
+            feature_rank=None if data.get("feature_rank") is None else int(data["feature_rank"]),
         )
 
 

@@ -89,7 +89,9 @@ class RequestHeader(ctypes.Structure):
 
     Scalar parameters set to 0 select the selector's configured default where the Rust
     documentation says so (``noise_var``, ``prior_var``, ``temperature``, ``batch_size``,
-    ``max_proxies``).
+    ``max_proxies``, ``state_lengthscale``, ``task_lengthscale``). ``temperature`` and
+    ``max_proxies`` are read by pool and GP requests, ``kernel`` (a :class:`Kernel` code) and the
+    two lengthscales by GP requests only.
     """
 
     _fields_ = [
@@ -107,7 +109,9 @@ class RequestHeader(ctypes.Structure):
         ("normalize", ctypes.c_uint32),
         ("max_proxies", ctypes.c_uint32),
         ("n_sections", ctypes.c_uint32),
-        ("reserved", ctypes.c_uint32),
+        ("kernel", ctypes.c_uint32),
+        ("state_lengthscale", ctypes.c_double),
+        ("task_lengthscale", ctypes.c_double),
         ("payload_bytes", ctypes.c_uint64),
         ("sections", SectionEntry * MAX_SECTIONS),
     ]
@@ -197,11 +201,25 @@ class Kind(_WireEnum):
     """What a request asks for.
 
     ``RANK`` is the generic request of DESIGN.md section 3; ``PING`` checks the envelope and the
-    section table, does no math and answers with an empty success (a health check).
+    section table, does no math and answers with an empty success (a health check); ``POOL``
+    is the pool request (embeddings of a trajectory pool, importance weights computed by the
+    selector) and ``GP`` the GP request (raw states, task features and an explicit kernel).
     """
 
     RANK = 1
     PING = 2
+    POOL = 3
+    GP = 4
+
+
+class Kernel(_WireEnum):
+    """The radial profile of both factors of a GP request's product kernel (header ``kernel``).
+
+    ``RBF``: ``exp(-r**2 / 2)``; ``MATERN52``: ``(1 + sqrt(5) r + 5 r**2 / 3) exp(-sqrt(5) r)``.
+    """
+
+    RBF = 0
+    MATERN52 = 1
 
 
 class Field(_WireEnum):
@@ -217,6 +235,16 @@ class Field(_WireEnum):
     BLOCK_TASK = 7
     BLOCK_WEIGHT = 8
     TASK_COUNTS = 9
+    # Request arrays of pool and GP requests.
+    POOL_EMBEDDINGS = 10
+    POOL_TRAJ = 11
+    TRAJ_TASK = 12
+    TRAJ_LOGLIK = 13
+    TASK_WEIGHTS = 14
+    POOL_STATES = 15
+    TASK_FEATURES = 16
+    CONDITIONING_STATES = 17
+    CONDITIONING_TASKS = 18
     # Response arrays.
     RANKING_TASK = 32
     RANKING_SCORE = 33
@@ -224,6 +252,8 @@ class Field(_WireEnum):
     DIAG_MEAN_VARIANCE = 35
     DIAG_EFFECTIVE_SAMPLE_SIZE = 36
     DIAG_TARGET_COUNT = 37
+    KERNEL_RESIDUAL = 38
+    FEATURE_RANK = 39
     # Header fields and parameters, named by errors.
     HEADER = 64
     PAYLOAD = 65
@@ -237,6 +267,9 @@ class Field(_WireEnum):
     N_TASKS = 73
     TEMPERATURE = 74
     MAX_PROXIES = 75
+    KERNEL = 76
+    STATE_LENGTHSCALE = 77
+    TASK_LENGTHSCALE = 78
 
 
 class ErrorCode(_WireEnum):
@@ -297,6 +330,37 @@ REQUEST_SECTIONS: tuple[SectionSpec, ...] = (
     SectionSpec(Field.TASK_COUNTS, DType.U32, ("T",)),
 )
 
+#: Arrays of a pool request (DESIGN.md section 3, "Pool request"), in payload order.
+POOL_SECTIONS: tuple[SectionSpec, ...] = (
+    SectionSpec(Field.CONDITIONING, DType.F32, ("n_D", "d")),
+    SectionSpec(Field.TASK_COUNTS, DType.U32, ("T",)),
+    SectionSpec(Field.POOL_EMBEDDINGS, DType.F32, ("T", "S", "d")),
+    SectionSpec(Field.POOL_TRAJ, DType.U32, ("S",)),
+    SectionSpec(Field.TRAJ_TASK, DType.U32, ("M",)),
+    SectionSpec(Field.TRAJ_LOGLIK, DType.F32, ("M", "T")),
+    SectionSpec(Field.TASK_WEIGHTS, DType.F32, ("T",)),
+)
+
+#: Arrays of a GP request (DESIGN.md section 3, "GP request"), in payload order.
+GP_SECTIONS: tuple[SectionSpec, ...] = (
+    SectionSpec(Field.TASK_COUNTS, DType.U32, ("T",)),
+    SectionSpec(Field.POOL_TRAJ, DType.U32, ("S",)),
+    SectionSpec(Field.TRAJ_TASK, DType.U32, ("M",)),
+    SectionSpec(Field.TRAJ_LOGLIK, DType.F32, ("M", "T")),
+    SectionSpec(Field.TASK_WEIGHTS, DType.F32, ("T",)),
+    SectionSpec(Field.POOL_STATES, DType.F32, ("S", "d_s")),
+    SectionSpec(Field.TASK_FEATURES, DType.F32, ("T", "d_c")),
+    SectionSpec(Field.CONDITIONING_STATES, DType.F32, ("n_D", "d_s")),
+    SectionSpec(Field.CONDITIONING_TASKS, DType.U32, ("n_D",)),
+)
+
+#: The arrays of each request kind that carries arrays.
+KIND_SECTIONS: dict[Kind, tuple[SectionSpec, ...]] = {
+    Kind.RANK: REQUEST_SECTIONS,
+    Kind.POOL: POOL_SECTIONS,
+    Kind.GP: GP_SECTIONS,
+}
+
 #: Response arrays.
 RESPONSE_SECTIONS: tuple[SectionSpec, ...] = (
     SectionSpec(Field.RANKING_TASK, DType.U32, ("n_ranked",)),
@@ -305,6 +369,12 @@ RESPONSE_SECTIONS: tuple[SectionSpec, ...] = (
     SectionSpec(Field.DIAG_MEAN_VARIANCE, DType.F64, ("T",)),
     SectionSpec(Field.DIAG_EFFECTIVE_SAMPLE_SIZE, DType.F64, ("T",)),
     SectionSpec(Field.DIAG_TARGET_COUNT, DType.U32, ("T",)),
+)
+
+#: Scalar (0-d) response sections that only GP answers carry.
+OPTIONAL_RESPONSE_SECTIONS: tuple[SectionSpec, ...] = (
+    SectionSpec(Field.KERNEL_RESIDUAL, DType.F64, ()),
+    SectionSpec(Field.FEATURE_RANK, DType.U32, ()),
 )
 
 
@@ -373,12 +443,16 @@ def align_up(value: int, align: int = SECTION_ALIGN) -> int:
 
 __all__ = [
     "DEFAULT_INSTANCE",
+    "GP_SECTIONS",
+    "KIND_SECTIONS",
     "MAX_INSTANCE_NAME_LEN",
     "MAX_NDIM",
     "MAX_SECTIONS",
     "MESSAGE_CAPACITY",
+    "OPTIONAL_RESPONSE_SECTIONS",
     "PAYLOAD_ELEMENT",
     "PAYLOAD_WORD_BYTES",
+    "POOL_SECTIONS",
     "PROTOCOL_VERSION",
     "REQUEST_MAGIC",
     "REQUEST_SECTIONS",
@@ -387,6 +461,7 @@ __all__ = [
     "DType",
     "ErrorCode",
     "Field",
+    "Kernel",
     "Kind",
     "Mode",
     "Objective",

@@ -5,14 +5,17 @@
 use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::time::Instant;
 
-use amf_bridge::decode::{decode_ping, decode_request, request_kind};
+use amf_bridge::decode::{
+    decode_gp_request, decode_ping, decode_pool_request, decode_request, request_kind,
+};
 use amf_bridge::error::WireError;
 use amf_bridge::limits::{Limits, ParamDefaults};
-use amf_bridge::outcome::RankOutcome;
-use amf_bridge::response::{empty_success, encode_outcome, error_response};
+use amf_bridge::outcome::{Answer, RankOutcome};
+use amf_bridge::response::{empty_success, encode_answer, error_response};
 use amf_bridge::wire::{ErrorCode, FieldId, RequestHeader, RequestKind, ResponseHeader};
 
 use crate::engine::{self, EngineError, EngineErrorKind, EngineOptions};
+use crate::{gp, pool};
 
 /// What the handler needs to know about the selector's configuration.
 #[derive(Debug, Clone)]
@@ -22,30 +25,81 @@ pub struct HandlerConfig {
     pub engine: EngineOptions,
 }
 
-fn engine_error(e: EngineError) -> WireError {
+/// An engine error as a wire error, naming the field of the request `kind` that caused it
+/// (the engine sees the generic request that pool and GP requests reduce to).
+fn engine_error(e: EngineError, kind: RequestKind) -> WireError {
     let code = match e.kind {
         EngineErrorKind::InvalidInput => ErrorCode::BadParameter,
         EngineErrorKind::Numerical => ErrorCode::Numerical,
     };
+    let field = match (kind, e.field) {
+        (RequestKind::Pool, "targets" | "candidates") => "pool_embeddings",
+        (RequestKind::Gp, "targets" | "candidates") => "pool_states",
+        (RequestKind::Gp, "conditioning") => "conditioning_states",
+        (RequestKind::Pool | RequestKind::Gp, "target_weights") => "task_weights",
+        (
+            RequestKind::Pool | RequestKind::Gp,
+            "target_tasks" | "candidate_block" | "block_task" | "block_weight",
+        ) => "payload",
+        (_, field) => field,
+    };
     WireError::new(
         code,
-        FieldId::from_name(e.field).unwrap_or(FieldId::Payload),
+        FieldId::from_name(field).unwrap_or(FieldId::Payload),
         e.message,
     )
 }
 
-/// Validates and ranks one request; decode time is recorded in the outcome.
+/// Validates and answers one `rank`, `pool` or `gp` request. The decode time is recorded in
+/// the outcome; the compute time includes the reduction of pool and GP requests (importance
+/// weights, kernel features) as well as the engine.
+pub fn answer_request(
+    header: &RequestHeader,
+    payload: &[u8],
+    config: &HandlerConfig,
+) -> Result<Answer, WireError> {
+    let started = Instant::now();
+    let (limits, defaults) = (&config.limits, &config.defaults);
+    let kind = request_kind(header).unwrap_or(RequestKind::Rank);
+    let (mut answer, decode_us, compute_started) = match kind {
+        RequestKind::Pool => {
+            let view = decode_pool_request(header, payload, limits, defaults)?;
+            let decoded = Instant::now();
+            let answer = pool::rank_pool(&view, &config.engine);
+            (answer, decoded - started, decoded)
+        }
+        RequestKind::Gp => {
+            let view = decode_gp_request(header, payload, limits, defaults)?;
+            let decoded = Instant::now();
+            let max_rank = usize::try_from(limits.max_dim).unwrap_or(usize::MAX);
+            let answer = gp::rank_gp(&view, &config.engine, max_rank);
+            (answer, decoded - started, decoded)
+        }
+        RequestKind::Rank | RequestKind::Ping => {
+            let view = decode_request(header, payload, limits, defaults)?;
+            let decoded = Instant::now();
+            let answer = engine::rank(&view, &config.engine).map(Answer::from);
+            (answer, decoded - started, decoded)
+        }
+    };
+    let compute_us = compute_started.elapsed().as_secs_f64() * 1e6;
+    if let Ok(a) = &mut answer {
+        a.outcome.timings.decode_us = decode_us.as_secs_f64() * 1e6;
+        if kind != RequestKind::Rank {
+            a.outcome.timings.compute_us = compute_us;
+        }
+    }
+    answer.map_err(|e| engine_error(e, kind))
+}
+
+/// Validates and ranks one request; decode time is recorded in the outcome. Pool and GP
+/// requests are answered too, without what only their answers carry (see [`answer_request`]).
 pub fn rank_request(
     header: &RequestHeader,
     payload: &[u8],
     config: &HandlerConfig,
 ) -> Result<RankOutcome, WireError> {
-    let started = Instant::now();
-    let view = decode_request(header, payload, &config.limits, &config.defaults)?;
-    let decode_us = started.elapsed().as_secs_f64() * 1e6;
-    let mut outcome = engine::rank(&view, &config.engine).map_err(engine_error)?;
-    outcome.timings.decode_us = decode_us;
-    Ok(outcome)
+    answer_request(header, payload, config).map(|a| a.outcome)
 }
 
 /// Like [`rank_request`], but a panic anywhere inside becomes an `internal` error.
@@ -54,7 +108,16 @@ pub fn rank_request_guarded(
     payload: &[u8],
     config: &HandlerConfig,
 ) -> Result<RankOutcome, WireError> {
-    catch_unwind(AssertUnwindSafe(|| rank_request(header, payload, config))).unwrap_or_else(|panic| {
+    answer_request_guarded(header, payload, config).map(|a| a.outcome)
+}
+
+/// Like [`answer_request`], but a panic anywhere inside becomes an `internal` error.
+pub fn answer_request_guarded(
+    header: &RequestHeader,
+    payload: &[u8],
+    config: &HandlerConfig,
+) -> Result<Answer, WireError> {
+    catch_unwind(AssertUnwindSafe(|| answer_request(header, payload, config))).unwrap_or_else(|panic| {
         let what = panic
             .downcast_ref::<&str>()
             .map(|s| s.to_string())
@@ -81,10 +144,10 @@ pub fn answer(
             Err(error) => (error_response(header.request_id, &error), vec![0]),
         };
     }
-    match rank_request_guarded(header, payload, config) {
-        Ok(outcome) => {
+    match answer_request_guarded(header, payload, config) {
+        Ok(answer) => {
             let started = Instant::now();
-            let (mut response, payload) = encode_outcome(header.request_id, &outcome);
+            let (mut response, payload) = encode_answer(header.request_id, &answer);
             response.encode_seconds = started.elapsed().as_secs_f64();
             (response, payload)
         }

@@ -7,7 +7,9 @@
 
 pub mod config;
 pub mod engine;
+pub mod gp;
 pub mod handler;
 pub mod npz;
 pub mod offline;
+pub mod pool;
 pub mod serve;

@@ -2,18 +2,25 @@
 //!
 //! The file is encoded into exactly the bytes a client would send and goes through the same
 //! validation and engine as the service, so both modes answer alike.
+//!
+//! Keys are the wire field names of the request kind, plus scalar parameters as 0-d arrays:
+//! `kind` (a string: `rank`, the default, `pool` or `gp`), `objective` (a string), `noise_var`,
+//! `prior_var`, `normalize`, `batch_size`, `seed`, `n_tasks`, and for pool and GP requests
+//! `temperature` and `max_proxies`, for GP requests `kernel` (a string: `rbf` or `matern52`),
+//! `state_lengthscale` and `task_lengthscale`. An array present with zero rows is sent as such
+//! (for pool and GP requests, an explicitly empty conditioning set).
 
 use std::collections::BTreeMap;
 use std::path::Path;
 
 use amf_bridge::error::WireError;
-use amf_bridge::outcome::RankOutcome;
+use amf_bridge::outcome::Answer;
 use amf_bridge::request::RequestParams;
 use amf_bridge::sections::SectionWriter;
-use amf_bridge::view::Objective;
-use amf_bridge::wire::{DType, ErrorCode, FieldId};
+use amf_bridge::view::{Kernel, Objective};
+use amf_bridge::wire::{DType, ErrorCode, FieldId, RequestHeader, RequestKind};
 
-use crate::handler::{rank_request_guarded, HandlerConfig};
+use crate::handler::{answer_request_guarded, HandlerConfig};
 use crate::npz::{read_npz, NpyArray, NpyData, NpzError};
 
 /// Why the offline mode failed.
@@ -30,8 +37,8 @@ pub enum OfflineError {
     },
 }
 
-/// Array fields in the canonical section order, with their wire dtype.
-const ARRAY_FIELDS: [(FieldId, DType); 9] = [
+/// Array fields of every kind in the canonical section order, with their wire dtype.
+const ARRAY_FIELDS: [(FieldId, DType); 18] = [
     (FieldId::Conditioning, DType::F32),
     (FieldId::Targets, DType::F32),
     (FieldId::TargetWeights, DType::F32),
@@ -41,9 +48,19 @@ const ARRAY_FIELDS: [(FieldId, DType); 9] = [
     (FieldId::BlockTask, DType::U32),
     (FieldId::BlockWeight, DType::F32),
     (FieldId::TaskCounts, DType::U32),
+    (FieldId::PoolEmbeddings, DType::F32),
+    (FieldId::PoolTraj, DType::U32),
+    (FieldId::TrajTask, DType::U32),
+    (FieldId::TrajLoglik, DType::F32),
+    (FieldId::TaskWeights, DType::F32),
+    (FieldId::PoolStates, DType::F32),
+    (FieldId::TaskFeatures, DType::F32),
+    (FieldId::ConditioningStates, DType::F32),
+    (FieldId::ConditioningTasks, DType::U32),
 ];
 
-const PARAM_FIELDS: [FieldId; 7] = [
+const PARAM_FIELDS: [FieldId; 13] = [
+    FieldId::Kind,
     FieldId::ObjectiveParam,
     FieldId::NoiseVar,
     FieldId::PriorVar,
@@ -51,6 +68,11 @@ const PARAM_FIELDS: [FieldId; 7] = [
     FieldId::BatchSize,
     FieldId::Seed,
     FieldId::NTasks,
+    FieldId::Temperature,
+    FieldId::MaxProxies,
+    FieldId::KernelParam,
+    FieldId::StateLengthscale,
+    FieldId::TaskLengthscale,
 ];
 
 fn bad(code: ErrorCode, field: FieldId, message: String) -> WireError {
@@ -119,6 +141,68 @@ fn scalar_int(
             ))
         }
     })
+}
+
+fn scalar_str(
+    arrays: &BTreeMap<String, NpyArray>,
+    field: FieldId,
+) -> Result<Option<&str>, WireError> {
+    match scalar(arrays, field)? {
+        None => Ok(None),
+        Some(NpyData::Str(s)) => Ok(Some(&s[0])),
+        Some(other) => Err(bad(
+            ErrorCode::BadDtype,
+            field,
+            format!("{} must be a string, got {}", field.name(), other.kind()),
+        )),
+    }
+}
+
+/// The request kind named by the `kind` key (default `rank`).
+fn kind(arrays: &BTreeMap<String, NpyArray>) -> Result<RequestKind, WireError> {
+    let Some(name) = scalar_str(arrays, FieldId::Kind)? else {
+        return Ok(RequestKind::Rank);
+    };
+    RequestKind::from_name(name)
+        .filter(|k| *k != RequestKind::Ping)
+        .ok_or_else(|| {
+            bad(
+                ErrorCode::Unsupported,
+                FieldId::Kind,
+                format!("kind {name:?} is unknown; use one of \"rank\", \"pool\", \"gp\""),
+            )
+        })
+}
+
+/// Writes the pool and GP parameters of the file into `header`.
+fn kind_params(
+    arrays: &BTreeMap<String, NpyArray>,
+    header: &mut RequestHeader,
+) -> Result<(), WireError> {
+    if let Some(t) = scalar_f64(arrays, FieldId::Temperature)? {
+        header.temperature = t;
+    }
+    if let Some(m) = scalar_int(arrays, FieldId::MaxProxies, u32::MAX as u64)? {
+        header.max_proxies = m as u32;
+    }
+    if let Some(name) = scalar_str(arrays, FieldId::KernelParam)? {
+        let kernel = Kernel::from_name(name).ok_or_else(|| {
+            let names: Vec<_> = Kernel::ALL.iter().map(|k| k.name()).collect();
+            bad(
+                ErrorCode::BadParameter,
+                FieldId::KernelParam,
+                format!("kernel {name:?} is unknown; use one of {names:?}"),
+            )
+        })?;
+        header.kernel = kernel.code();
+    }
+    if let Some(l) = scalar_f64(arrays, FieldId::StateLengthscale)? {
+        header.state_lengthscale = l;
+    }
+    if let Some(l) = scalar_f64(arrays, FieldId::TaskLengthscale)? {
+        header.task_lengthscale = l;
+    }
+    Ok(())
 }
 
 fn params(arrays: &BTreeMap<String, NpyArray>) -> Result<RequestParams, WireError> {
@@ -198,8 +282,8 @@ fn wire_bytes(field: FieldId, dtype: DType, a: &NpyArray) -> Result<Vec<u8>, Wir
     }
 }
 
-/// Ranks the request stored in `input`.
-pub fn rank_file(input: &Path, config: &HandlerConfig) -> Result<RankOutcome, OfflineError> {
+/// Answers the request stored in `input` (any kind).
+pub fn rank_file(input: &Path, config: &HandlerConfig) -> Result<Answer, OfflineError> {
     let arrays = read_npz(input)?;
     let known = |k: &str| {
         ARRAY_FIELDS.iter().any(|(f, _)| f.name() == k)
@@ -218,10 +302,12 @@ pub fn rank_file(input: &Path, config: &HandlerConfig) -> Result<RankOutcome, Of
         )
         .into());
     }
+    let kind = kind(&arrays)?;
     let params = params(&arrays)?;
     let mut writer = SectionWriter::new();
     let mut ids: Vec<u32> = Vec::new();
     let mut n_task_counts = None;
+    let mut n_pool_tasks = None;
     for (field, dtype) in ARRAY_FIELDS {
         let Some(a) = arrays.get(field.name()) else {
             continue;
@@ -249,18 +335,28 @@ pub fn rank_file(input: &Path, config: &HandlerConfig) -> Result<RankOutcome, Of
         if field == FieldId::TaskCounts {
             n_task_counts = Some(a.shape.iter().product::<usize>() as u32);
         }
+        // Pool and GP requests: T is the first dimension of the pool embeddings / features.
+        if matches!(
+            (kind, field),
+            (RequestKind::Pool, FieldId::PoolEmbeddings) | (RequestKind::Gp, FieldId::TaskFeatures)
+        ) {
+            n_pool_tasks = a.shape.first().map(|&t| t as u32);
+        }
         writer.push_bytes(field, dtype, &a.shape, &bytes);
     }
     let n_tasks = params
         .n_tasks
+        .or(n_pool_tasks)
         .or(n_task_counts)
         .unwrap_or_else(|| ids.iter().max().map_or(0, |m| m + 1));
     let mut header = params.header(1, n_tasks);
+    header.kind = kind.code();
+    kind_params(&arrays, &mut header)?;
     header.payload_bytes = writer.payload_bytes();
     let (payload, sections, n_sections) = writer.finish();
     header.sections = sections;
     header.n_sections = n_sections;
-    Ok(rank_request_guarded(
+    Ok(answer_request_guarded(
         &header,
         bytemuck::cast_slice(&payload),
         config,
@@ -268,7 +364,7 @@ pub fn rank_file(input: &Path, config: &HandlerConfig) -> Result<RankOutcome, Of
 }
 
 /// Writes `outcome` as pretty JSON to `output`.
-pub fn write_json(outcome: &RankOutcome, output: &Path) -> Result<(), OfflineError> {
+pub fn write_json(outcome: &Answer, output: &Path) -> Result<(), OfflineError> {
     let text = serde_json::to_string_pretty(outcome).expect("outcomes always serialise");
     std::fs::write(output, text + "\n").map_err(|source| OfflineError::Write {
         path: output.display().to_string(),

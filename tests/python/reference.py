@@ -18,12 +18,25 @@ means something.
 * Ranking by score descending, ties to the smaller id (scores of the first step). Greedy picks:
   after each pick, the rows of the picked task's highest-weight block (ties: the first) join the
   conditioning and every score is recomputed.
+
+Pool and GP requests (``reference_pool``, ``reference_gp``), from DESIGN.md section 3 alone:
+
+* ``log w_i(c) = tau * (traj_loglik[i, c] - traj_loglik[i, traj_task[i]])``, ``w(c)`` = softmax
+  over the trajectories i (log-sum-exp in float64); ESS ``1 / sum_i w_i(c)**2``.
+* Targets: every pair (c, s) with ``omega = mu(c) * w_traj(s)(c) / L_traj(s)``, task c. Blocks of
+  task c': every trajectory j re-paired with c', weight ``w_j(c')``; with ``max_proxies = k > 0``
+  the k heaviest (ties: smaller j), renormalised. Conditioning: absent = every pool state paired
+  with its own trajectory's task; present (possibly empty) = as given.
+* Pool: rows are ``pool_embeddings[c, s]``, then the generic reference above. GP: a dense
+  function-space GP on the pairs with the explicit product kernel
+  ``prior_var * k(|s - s'| / l_s) * k(|f_c - f_c'| / l_c)`` (no normalisation), never features.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -69,6 +82,8 @@ class ReferenceResult:
     pick_gaps: list[float] = field(default_factory=list)
     # Score vector (by task id, NaN for unranked) at each greedy step.
     step_scores: list[np.ndarray] = field(default_factory=list)
+    # Pool and GP requests: 1 / sum_i w_i(c)**2 per task (None for generic requests).
+    effective_sample_size: np.ndarray | None = None
 
     @property
     def ranking(self) -> list[tuple[int, float]]:
@@ -155,6 +170,48 @@ def reference_rank(
     kappa = float(np.mean(np.einsum("ij,ij->i", x_targets, x_targets))) if normalize else 1.0
     gp = _GP(sigma2 / kappa, rho2)
 
+    return _rank_core(
+        gp,
+        x_targets=x_targets,
+        x_cand=x_cand,
+        x_cond=x_cond,
+        cand_block=cand_block,
+        blk_task=blk_task,
+        blk_weight=blk_weight,
+        omega=omega,
+        target_tasks=target_tasks,
+        task_counts=task_counts,
+        objective=objective,
+        rho2=rho2,
+        batch_size=batch_size,
+        seed=seed,
+        n_tasks=n_tasks,
+    )
+
+
+def _rank_core(
+    gp: Any,
+    *,
+    x_targets: np.ndarray,
+    x_cand: np.ndarray,
+    x_cond: np.ndarray,
+    cand_block: np.ndarray,
+    blk_task: np.ndarray,
+    blk_weight: np.ndarray,
+    omega: np.ndarray,
+    target_tasks: object,
+    task_counts: object,
+    objective: str,
+    rho2: float,
+    batch_size: int,
+    seed: int,
+    n_tasks: int,
+) -> ReferenceResult:
+    """Rank with any GP that has ``posterior_variance(query_rows, observed_rows)``.
+
+    ``omega`` is normalised; rows are whatever the GP's kernel reads (embeddings, pairs).
+    """
+    n_blocks = blk_task.shape[0]
     block_rows = [x_cand[cand_block == b] for b in range(n_blocks)]
     ranked = sorted({int(t) for t in blk_task})
     blocks_of = {c: [b for b in range(n_blocks) if blk_task[b] == c] for c in ranked}
@@ -247,3 +304,239 @@ def reference_rank(
         pick_gaps=pick_gaps,
         step_scores=step_scores,
     )
+
+
+# ---------------------------------------------------------------------------------------------
+# Pool and GP requests
+
+
+def reference_importance_weights(
+    traj_loglik: object, traj_task: object, temperature: float = 1.0
+) -> tuple[np.ndarray, np.ndarray]:
+    """Return ``w`` of shape (T, M) (``w[c, i] = w_i(c)``) and the ESS of each task."""
+    loglik = _f64(traj_loglik)  # (M, T)
+    own_task = np.asarray(traj_task, dtype=np.int64)
+    n_traj = loglik.shape[0]
+    own = loglik[np.arange(n_traj), own_task]
+    log_w = (temperature * (loglik - own[:, None])).T  # (T, M)
+    log_w = log_w - log_w.max(axis=1, keepdims=True)
+    w = np.exp(log_w)
+    w /= w.sum(axis=1, keepdims=True)
+    return w, 1.0 / np.sum(w * w, axis=1)
+
+
+@dataclass
+class _PoolReduction:
+    """The generic request a pool reduces to, as (task, state) pair indices."""
+
+    weights: np.ndarray  # (T, M)
+    ess: np.ndarray  # (T,)
+    states_of: list[np.ndarray]  # pool states of each trajectory
+    omega: np.ndarray  # (T * S,), target (c, s) at c * S + s
+    target_tasks: np.ndarray  # (T * S,)
+    blocks: list[tuple[int, int, float]]  # (task, trajectory, weight)
+    default_pairs: list[tuple[int, int]]  # (task, state) of the default conditioning
+
+
+def _reduce_pool(
+    *,
+    n_tasks: int,
+    pool_traj: object,
+    traj_task: object,
+    traj_loglik: object,
+    task_weights: object,
+    temperature: float,
+    max_proxies: int,
+) -> _PoolReduction:
+    traj = np.asarray(pool_traj, dtype=np.int64)
+    own = np.asarray(traj_task, dtype=np.int64)
+    n_traj = own.shape[0]
+    n_states = traj.shape[0]
+    w, ess = reference_importance_weights(traj_loglik, own, temperature)
+    mu = np.full(n_tasks, 1.0 / n_tasks) if task_weights is None else _f64(task_weights)
+    mu = mu / mu.sum()
+    states_of = [np.flatnonzero(traj == i) for i in range(n_traj)]
+    lengths = np.array([len(s) for s in states_of], dtype=np.float64)
+    omega = np.concatenate([mu[c] * w[c, traj] / lengths[traj] for c in range(n_tasks)])
+    target_tasks = np.repeat(np.arange(n_tasks), n_states)
+    blocks = []
+    for c in range(n_tasks):
+        order = sorted(range(n_traj), key=lambda j: (-w[c, j], j))
+        kept = sorted(order[:max_proxies] if max_proxies else order)
+        total = sum(w[c, j] for j in kept)
+        blocks.extend((c, j, float(w[c, j] / total)) for j in kept)
+    default_pairs = [(int(own[traj[s]]), s) for s in range(n_states)]
+    return _PoolReduction(w, ess, states_of, omega, target_tasks, blocks, default_pairs)
+
+
+def reference_pool(
+    *,
+    pool_embeddings: object,
+    pool_traj: object,
+    traj_task: object,
+    traj_loglik: object,
+    task_weights: object = None,
+    conditioning: object = None,
+    task_counts: object = None,
+    objective: str = "amf",
+    noise_var: float | None = None,
+    prior_var: float | None = None,
+    normalize: bool = True,
+    batch_size: int = 1,
+    seed: int = 0,
+    temperature: float = 1.0,
+    max_proxies: int = 0,
+) -> ReferenceResult:
+    """Answer a pool request by brute force (keyword arguments as ``Client.rank_pool``)."""
+    emb = _f64(pool_embeddings)
+    n_tasks, n_states, d = emb.shape
+    red = _reduce_pool(
+        n_tasks=n_tasks,
+        pool_traj=pool_traj,
+        traj_task=traj_task,
+        traj_loglik=traj_loglik,
+        task_weights=task_weights,
+        temperature=temperature,
+        max_proxies=max_proxies,
+    )
+    candidates = np.vstack([emb[c, red.states_of[j]] for c, j, _ in red.blocks])
+    sizes = [len(red.states_of[j]) for _, j, _ in red.blocks]
+    if conditioning is None:
+        x_cond = np.array([emb[c, s] for c, s in red.default_pairs]).reshape(-1, d)
+    else:
+        x_cond = _f64(conditioning).reshape(-1, d)
+    result = reference_rank(
+        targets=emb.reshape(n_tasks * n_states, d),
+        target_weights=red.omega,
+        target_tasks=red.target_tasks,
+        candidates=candidates,
+        candidate_block=np.repeat(np.arange(len(red.blocks)), sizes),
+        block_task=np.array([c for c, _, _ in red.blocks]),
+        block_weight=np.array([w for _, _, w in red.blocks]),
+        conditioning=x_cond,
+        task_counts=task_counts,
+        objective=objective,
+        noise_var=noise_var,
+        prior_var=prior_var,
+        normalize=normalize,
+        batch_size=batch_size,
+        seed=seed,
+        n_tasks=n_tasks,
+    )
+    result.effective_sample_size = red.ess
+    return result
+
+
+def _profile(kernel: str, r: np.ndarray) -> np.ndarray:
+    if kernel == "rbf":
+        return np.exp(-0.5 * r * r)
+    if kernel == "matern52":
+        a = math.sqrt(5.0) * r
+        return (1.0 + a + a * a / 3.0) * np.exp(-a)
+    raise ValueError(f"unknown kernel {kernel!r}")
+
+
+def _distances(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    return np.sqrt(np.sum((a[:, None, :] - b[None, :, :]) ** 2, axis=-1))
+
+
+class _ProductKernelGP:
+    """Function-space GP on pair rows ``[state (d_s), task features (d_c)]``."""
+
+    def __init__(
+        self, d_s: int, kernel: str, l_s: float, l_c: float, prior_var: float, noise_var: float
+    ) -> None:
+        self.d_s, self.kernel_name, self.l_s, self.l_c = d_s, kernel, l_s, l_c
+        self.prior_var = prior_var
+        self.noise_var = noise_var
+
+    def kernel(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        d_s = self.d_s
+        k_s = _profile(self.kernel_name, _distances(a[:, :d_s], b[:, :d_s]) / self.l_s)
+        k_c = _profile(self.kernel_name, _distances(a[:, d_s:], b[:, d_s:]) / self.l_c)
+        return self.prior_var * k_s * k_c
+
+    def posterior_variance(self, query: np.ndarray, observed: np.ndarray) -> np.ndarray:
+        prior = np.full(query.shape[0], self.prior_var)
+        if observed.shape[0] == 0:
+            return prior
+        gram = self.kernel(observed, observed) + self.noise_var * np.eye(observed.shape[0])
+        cross = self.kernel(observed, query)
+        return prior - np.einsum("ij,ij->j", cross, np.linalg.solve(gram, cross))
+
+
+def reference_gp(
+    *,
+    pool_states: object,
+    task_features: object,
+    pool_traj: object,
+    traj_task: object,
+    traj_loglik: object,
+    task_weights: object = None,
+    conditioning_states: object = None,
+    conditioning_tasks: object = None,
+    task_counts: object = None,
+    kernel: str = "rbf",
+    state_lengthscale: float = 1.0,
+    task_lengthscale: float = 0.6,
+    objective: str = "amf",
+    noise_var: float | None = None,
+    prior_var: float | None = None,
+    batch_size: int = 1,
+    seed: int = 0,
+    temperature: float = 1.0,
+    max_proxies: int = 0,
+) -> ReferenceResult:
+    """Answer a GP request by brute force (keyword arguments as ``Client.rank_gp``)."""
+    states = _f64(pool_states)
+    feats = _f64(task_features)
+    n_states, d_s = states.shape
+    n_tasks = feats.shape[0]
+    red = _reduce_pool(
+        n_tasks=n_tasks,
+        pool_traj=pool_traj,
+        traj_task=traj_task,
+        traj_loglik=traj_loglik,
+        task_weights=task_weights,
+        temperature=temperature,
+        max_proxies=max_proxies,
+    )
+
+    def pairs(tasks: object, rows: np.ndarray) -> np.ndarray:
+        tasks = np.asarray(tasks, dtype=np.int64).reshape(-1)
+        return np.hstack([rows.reshape(len(tasks), d_s), feats[tasks]])
+
+    x_targets = pairs(np.repeat(np.arange(n_tasks), n_states), np.tile(states, (n_tasks, 1)))
+    x_cand = np.vstack(
+        [
+            pairs(np.full(len(red.states_of[j]), c), states[red.states_of[j]])
+            for c, j, _ in red.blocks
+        ]
+    )
+    sizes = [len(red.states_of[j]) for _, j, _ in red.blocks]
+    if conditioning_states is None:
+        x_cond = pairs([c for c, _ in red.default_pairs], states[[s for _, s in red.default_pairs]])
+    else:
+        x_cond = pairs(conditioning_tasks, _f64(conditioning_states).reshape(-1, d_s))
+    rho2 = DEFAULT_NOISE_VAR if noise_var is None else float(noise_var)
+    sigma2 = DEFAULT_PRIOR_VAR if prior_var is None else float(prior_var)
+    gp = _ProductKernelGP(d_s, kernel, state_lengthscale, task_lengthscale, sigma2, rho2)
+    result = _rank_core(
+        gp,
+        x_targets=x_targets,
+        x_cand=x_cand,
+        x_cond=x_cond,
+        cand_block=np.repeat(np.arange(len(red.blocks)), sizes),
+        blk_task=np.array([c for c, _, _ in red.blocks], dtype=np.int64),
+        blk_weight=np.array([w for _, _, w in red.blocks]),
+        omega=red.omega / red.omega.sum(),
+        target_tasks=red.target_tasks,
+        task_counts=task_counts,
+        objective=objective,
+        rho2=rho2,
+        batch_size=batch_size,
+        seed=seed,
+        n_tasks=n_tasks,
+    )
+    result.effective_sample_size = red.ess
+    return result
