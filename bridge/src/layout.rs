@@ -10,7 +10,7 @@ use std::collections::BTreeMap;
 
 use crate::outcome::ComputeMode;
 use crate::service::ServiceNames;
-use crate::view::Objective;
+use crate::view::{Kernel, Objective};
 use crate::wire::*;
 
 /// One field of a `#[repr(C)]` struct.
@@ -53,6 +53,8 @@ pub struct WireLayout {
     pub objectives: BTreeMap<&'static str, u32>,
     pub kinds: BTreeMap<&'static str, u32>,
     pub modes: BTreeMap<&'static str, u32>,
+    /// GP kernel profiles (header field `kernel`).
+    pub kernels: BTreeMap<&'static str, u32>,
     /// Service names with `{instance}` where the instance name goes.
     pub services: ServiceNames,
 }
@@ -168,6 +170,7 @@ pub fn wire_layout() -> WireLayout {
             .map(|k| (k.name(), k.code()))
             .collect(),
         modes: BTreeMap::from([("exact", ComputeMode::Exact.code())]),
+        kernels: Kernel::ALL.iter().map(|k| (k.name(), k.code())).collect(),
         services: ServiceNames::template(),
     }
 }

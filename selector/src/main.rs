@@ -37,10 +37,15 @@ enum Command {
     },
     /// Rank one request stored in an .npz file and write the answer as JSON.
     ///
-    /// npz keys are the wire field names (conditioning, targets, target_weights, target_tasks,
-    /// candidates, candidate_block, block_task, block_weight, task_counts) plus scalar
-    /// parameters as 0-d arrays (objective as a string, noise_var, prior_var, normalize,
-    /// batch_size, seed, n_tasks).
+    /// npz keys are the wire field names plus scalar parameters as 0-d arrays. `kind` (string:
+    /// rank (default), pool or gp) picks the request. rank: conditioning, targets,
+    /// target_weights, target_tasks, candidates, candidate_block, block_task, block_weight,
+    /// task_counts. pool: pool_embeddings, pool_traj, traj_task, traj_loglik, task_weights,
+    /// conditioning, task_counts. gp: pool_states, task_features, pool_traj, traj_task,
+    /// traj_loglik, task_weights, conditioning_states, conditioning_tasks, task_counts.
+    /// Scalars: objective (string), noise_var, prior_var, normalize, batch_size, seed,
+    /// n_tasks, temperature, max_proxies, kernel (string: rbf or matern52),
+    /// state_lengthscale, task_lengthscale.
     Rank {
         /// The request (.npz).
         #[arg(long)]

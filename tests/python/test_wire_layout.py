@@ -79,6 +79,7 @@ def test_no_unmirrored_struct(layout):
         ("objectives", wire.Objective),
         ("kinds", wire.Kind),
         ("modes", wire.Mode),
+        ("kernels", wire.Kernel),
     ],
 )
 def test_code_table_matches_rust(layout, key, enum):
@@ -110,6 +111,7 @@ def test_constants_match_rust(layout):
         "objectives",
         "kinds",
         "modes",
+        "kernels",
         "services",
     }
     assert set(layout) == known, f"unmirrored layout keys: {set(layout) - known}"
