@@ -28,4 +28,10 @@ fi
 echo "==> installing Python packages into .venv"
 .venv/bin/python -m pip install --quiet --disable-pip-version-check -r python/requirements-dev.txt
 .venv/bin/python -m pip install --quiet --disable-pip-version-check --no-deps -e ./python
+if .venv/bin/python -c 'import sys; sys.exit(0 if sys.version_info >= (3, 12) else 1)'; then
+  echo "==> installing the JAX/MJX producer's packages (python/requirements-jax.txt)"
+  .venv/bin/python -m pip install --quiet --disable-pip-version-check -r python/requirements-jax.txt
+else
+  echo "==> Python < 3.12: skipping JAX/MJX (jax 0.12 needs 3.12); its tests will be skipped"
+fi
 echo "==> set-up done: target/release/amf-selector, .venv"

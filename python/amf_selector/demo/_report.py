@@ -1,0 +1,257 @@
+"""Reporting helpers of the demos: progress bar, bootstrap bands, summary table, plot."""
+
+from __future__ import annotations
+
+import math
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any, TextIO
+
+import numpy as np
+
+__all__ = ["Progress", "bootstrap_mean_ci", "format_table", "plot_success"]
+
+
+class Progress:
+    """A tiny progress bar on a stream (in place on a terminal, a line every 10% otherwise).
+
+    Parameters
+    ----------
+    total : int
+        Number of steps.
+    label : str, optional
+        Text before the bar.
+    stream : file, optional
+        Where to write (default ``sys.stderr``).
+    enabled : bool, optional
+        Write nothing when false.
+    """
+
+    def __init__(
+        self,
+        total: int,
+        label: str = "",
+        stream: TextIO | None = None,
+        *,
+        enabled: bool = True,
+    ) -> None:
+        self.total = max(int(total), 1)
+        self.label = label
+        self.stream = stream if stream is not None else sys.stderr
+        self.enabled = enabled
+        self.done = 0
+        self.start = time.monotonic()
+        self._tty = bool(getattr(self.stream, "isatty", lambda: False)())
+        self._last_decile = -1
+        self._last_draw = 0.0
+
+    def update(self, steps: int = 1) -> None:
+        """Advance by ``steps`` and redraw."""
+        self.done = min(self.done + steps, self.total)
+        if not self.enabled:
+            return
+        now = time.monotonic()
+        if self._tty:
+            if now - self._last_draw >= 0.1 or self.done == self.total:
+                self._last_draw = now
+                self.stream.write("\r" + self._line(now))
+                self.stream.flush()
+        else:
+            decile = (10 * self.done) // self.total
+            if decile != self._last_decile:
+                self._last_decile = decile
+                self.stream.write(self._line(now) + "\n")
+                self.stream.flush()
+
+    def close(self) -> None:
+        """End the bar's line."""
+        if self.enabled and self._tty:
+            self.stream.write("\r" + self._line(time.monotonic()) + "\n")
+            self.stream.flush()
+
+    def _line(self, now: float) -> str:
+        elapsed = now - self.start
+        frac = self.done / self.total
+        width = 30
+        bar = "#" * int(round(width * frac)) + "." * (width - int(round(width * frac)))
+        eta = elapsed / frac - elapsed if frac > 0 else math.nan
+        eta_text = f"ETA {eta:5.0f} s" if math.isfinite(eta) else "ETA     ? s"
+        return (
+            f"{self.label}[{bar}] {self.done}/{self.total} rounds, "
+            f"{elapsed:5.0f} s elapsed, {eta_text}"
+        )
+
+
+def bootstrap_mean_ci(
+    samples: np.ndarray, level: float = 0.9, n_boot: int = 2000, seed: int = 0
+) -> tuple[np.ndarray, np.ndarray]:
+    """Percentile bootstrap confidence interval of the mean over the first axis.
+
+    Parameters
+    ----------
+    samples : numpy.ndarray, shape (n, ...)
+        One row per seed.
+    level : float, optional
+        Coverage of the interval (0.9: the 5th and 95th percentiles).
+    n_boot : int, optional
+        Number of bootstrap resamples.
+    seed : int, optional
+        Seed of the resampling.
+
+    Returns
+    -------
+    low, high : numpy.ndarray, shape (...)
+        Interval bounds (equal to the mean when ``n == 1``).
+    """
+    samples = np.asarray(samples, dtype=np.float64)
+    n = samples.shape[0]
+    if n <= 1:
+        mean = samples.mean(axis=0)
+        return mean, mean
+    rng = np.random.default_rng(seed)
+    idx = rng.integers(0, n, size=(n_boot, n))
+    means = samples[idx].mean(axis=1)
+    alpha = (1.0 - level) / 2.0
+    return np.quantile(means, alpha, axis=0), np.quantile(means, 1.0 - alpha, axis=0)
+
+
+def format_table(runs: Sequence[dict[str, Any]], strategies: Sequence[str]) -> str:
+    """AUC per coverage (rows) and strategy (columns), with paired AMF differences.
+
+    Parameters
+    ----------
+    runs : sequence of dict
+        Entries of ``results.json``'s ``runs`` (with ``per_seed``).
+    strategies : sequence of str
+        Column order.
+
+    Returns
+    -------
+    str
+        The table.
+    """
+    by_key = {(r["coverage"], r["strategy"]): r for r in runs}
+    coverages = sorted({r["coverage"] for r in runs})
+    comparisons = [s for s in ("uniform", "rebalance") if s in strategies and "amf" in strategies]
+    header = f"{'coverage':>8}" + "".join(f"  {s:>9}" for s in strategies)
+    header += "".join(f"  {'amf-' + s + ' [90% CI]':>26}" for s in comparisons)
+    lines = [header]
+    for k in coverages:
+        row = f"{k:>8}"
+        for s in strategies:
+            run = by_key.get((k, s))
+            row += f"  {run['auc']:>9.3f}" if run else f"  {'-':>9}"
+        for s in comparisons:
+            diff = paired_difference(by_key.get((k, "amf")), by_key.get((k, s)))
+            if diff is None:
+                row += f"  {'-':>26}"
+            else:
+                mean, low, high = diff
+                row += f"  {f'{mean:+.3f} [{low:+.3f}, {high:+.3f}]':>26}"
+        lines.append(row)
+    return "\n".join(lines)
+
+
+def paired_difference(
+    a: dict[str, Any] | None, b: dict[str, Any] | None
+) -> tuple[float, float, float] | None:
+    """Mean and 90% bootstrap interval of the per-seed AUC difference ``a - b``.
+
+    Seeds are paired (the runs share their random streams); seeds present in only one run are
+    ignored. ``None`` when either run is missing or no seed is shared.
+    """
+    if a is None or b is None:
+        return None
+    auc_a = {s["seed"]: s["auc"] for s in a["per_seed"]}
+    auc_b = {s["seed"]: s["auc"] for s in b["per_seed"]}
+    shared = sorted(set(auc_a) & set(auc_b))
+    if not shared:
+        return None
+    diffs = np.array([auc_a[s] - auc_b[s] for s in shared])
+    low, high = bootstrap_mean_ci(diffs)
+    return float(diffs.mean()), float(low), float(high)
+
+
+_COLORS = {"amf": "tab:blue", "uniform": "tab:gray", "rebalance": "tab:green", "vtl": "tab:orange"}
+
+
+def plot_success(
+    runs: Sequence[dict[str, Any]],
+    strategies: Sequence[str],
+    path: Path,
+    *,
+    batch_size: int = 1,
+    n_tasks: int = 12,
+) -> bool:
+    """Plot multi-task success against demonstrations, one panel per coverage level.
+
+    Lines are means over seeds, bands 90% bootstrap intervals of the mean. Needs matplotlib;
+    returns ``False`` (and writes nothing) when it is not installed.
+
+    Parameters
+    ----------
+    runs : sequence of dict
+        Entries of ``results.json``'s ``runs`` (with ``per_seed``).
+    strategies : sequence of str
+        Which lines, in this order.
+    path : pathlib.Path
+        Output image (PNG).
+    batch_size : int, optional
+        Demonstrations per round (the x axis counts demonstrations).
+    n_tasks : int, optional
+        Number of tasks (for the panel titles).
+
+    Returns
+    -------
+    bool
+        Whether the figure was written.
+    """
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        return False
+    coverages = sorted({r["coverage"] for r in runs})
+    n_panels = len(coverages)
+    n_cols = min(n_panels, 4)
+    n_rows = math.ceil(n_panels / n_cols)
+    fig, axes = plt.subplots(
+        n_rows,
+        n_cols,
+        figsize=(3.6 * n_cols, 3.0 * n_rows + 0.4),
+        sharey=True,
+        squeeze=False,
+    )
+    by_key = {(r["coverage"], r["strategy"]): r for r in runs}
+    for i, k in enumerate(coverages):
+        ax = axes[i // n_cols][i % n_cols]
+        for s in strategies:
+            run = by_key.get((k, s))
+            if run is None:
+                continue
+            curves = np.array([[p["initial_success"], *p["curve"]] for p in run["per_seed"]])
+            x = batch_size * np.arange(curves.shape[1])
+            low, high = bootstrap_mean_ci(curves)
+            color = _COLORS.get(s)
+            ax.plot(x, curves.mean(axis=0), color=color, label=f"{s} (AUC {run['auc']:.2f})")
+            ax.fill_between(x, low, high, color=color, alpha=0.2, linewidth=0)
+        ax.set_title(f"{k} of {n_tasks} tasks pre-trained")
+        ax.set_ylim(-0.02, 1.02)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7, loc="lower right")
+        if i % n_cols == 0:
+            ax.set_ylabel("multi-task success")
+        if i // n_cols == n_rows - 1:
+            ax.set_xlabel("fine-tuning demonstrations")
+    for j in range(n_panels, n_rows * n_cols):
+        axes[j // n_cols][j % n_cols].set_visible(False)
+    n_seeds = max(r["seeds"] for r in runs)
+    fig.suptitle(f"2D integrator: success vs demonstrations (mean, 90% CI over {n_seeds} seeds)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return True
