@@ -4,11 +4,23 @@
 //! and a naive Cholesky: it builds the kernel matrix k = σ_p²/κ·φᵀφ' over conditioning ∪
 //! candidates ∪ targets explicitly and computes v(x) = k(x,x) − k_xS (K_SS + ρ²I)⁻¹ k_Sx for
 //! every conditioning set S it needs, re-running the greedy loop itself. The engine works in
-//! weight space with faer; agreement of the two is the evidence that the engine is right.
+//! weight or function space with faer, f64 or f32 cross products, 1 or more threads;
+//! agreement of every such path with the reference is the evidence that the engine is right.
+//!
+//! Tolerances: f64 paths must match each score to 1e-6 relative (observed ~1e-12). f32 paths
+//! (the large-request default) must match to 1e-4 relative or 1e-4 of the step's largest
+//! score, whichever is larger, and may order or pick differently only where the reference
+//! scores are that close (a documented near-tie). Why 1e-4: each cross-product entry is a
+//! length-d f32 dot product with relative error ~√d·2⁻²⁴ ≈ 5e-7 at d = 64 of ‖ŵ‖‖φ‖, which
+//! is the exact answer for targets perturbed by that much; squared, logged and summed in f64
+//! over targets this stays below ~1e-5 on these requests (printed), so 1e-4 leaves a 10×
+//! margin without hiding a wrong formula (those show up at 1e-2 or worse).
 
 use amf_bridge::outcome::{ComputeMode, RankOutcome};
 use amf_bridge::view::{MatrixView, Objective, RankParams, RankRequestView};
-use amf_selector::engine::{rank, EngineErrorKind, EngineOptions};
+use amf_selector::engine::{
+    rank, rank_profiled, EngineErrorKind, EngineOptions, Precision, Space, Tuning,
+};
 
 // ---------------------------------------------------------------------------------------------
 // Test data generation
@@ -435,12 +447,79 @@ thread_local! {
     static WORST: std::cell::Cell<f64> = const { std::cell::Cell::new(0.0) };
 }
 
+/// One way of running the engine, and how close it must come to the reference.
+#[derive(Clone, Copy, Debug)]
+struct Path {
+    opts: EngineOptions,
+    tuning: Tuning,
+    /// Relative tolerance on scores; for f32 also the fraction of the step's top score
+    /// below which differences are accepted, and the width of a near-tie.
+    tol: f64,
+}
+
+const EXACT_TOL: f64 = 1e-6;
+const F32_TOL: f64 = 1e-4;
+
+impl Path {
+    /// What the service runs.
+    fn default_path() -> Self {
+        Path {
+            opts: EngineOptions::default(),
+            tuning: Tuning::default(),
+            tol: EXACT_TOL,
+        }
+    }
+
+    /// A forced space, precision and thread count, with panels, target chunks and transform
+    /// buffers small enough that even these small requests use several of each.
+    fn forced(space: Space, precision: Precision, threads: usize) -> Self {
+        Path {
+            opts: EngineOptions { threads },
+            tuning: Tuning {
+                space: Some(space),
+                precision: Some(precision),
+                panel_bytes: 64 * 8 * 12,
+                target_chunk: 7,
+                transform_columns: 5,
+                ..Tuning::default()
+            },
+            tol: match precision {
+                Precision::F64 => EXACT_TOL,
+                Precision::F32 => F32_TOL,
+            },
+        }
+    }
+
+    fn is_f32(&self) -> bool {
+        self.tol > EXACT_TOL
+    }
+}
+
+/// Every forced path: both spaces × both precisions × 1 and 2 threads.
+fn all_paths() -> Vec<Path> {
+    let mut out = Vec::new();
+    for space in [Space::Weight, Space::Function] {
+        for precision in [Precision::F64, Precision::F32] {
+            for threads in [1, 2] {
+                out.push(Path::forced(space, precision, threads));
+            }
+        }
+    }
+    out
+}
+
 fn close(engine: f64, reference: f64) -> bool {
+    close_tol(engine, reference, EXACT_TOL, 0.0)
+}
+
+/// |engine − reference| within `tol` relative, or below the floor: 1e-9 absolute, or
+/// `scale_tol` (the f32 allowance relative to the step's top score).
+fn close_tol(engine: f64, reference: f64, tol: f64, scale_tol: f64) -> bool {
     let e = (engine - reference).abs();
-    if reference.abs() > 1e-9 {
+    if reference.abs() > 1e-9 && reference.abs() > scale_tol {
         WORST.with(|w| w.set(w.get().max(e / reference.abs())));
     }
-    e <= 1e-9 || e <= 1e-6 * reference.abs()
+    e <= 1e-9 || e <= tol * reference.abs() || e <= scale_tol
 }
 
 fn report_worst(test: &str) {
@@ -450,14 +529,29 @@ fn report_worst(test: &str) {
     );
 }
 
-/// Reference scores this close are a tie: either order is accepted.
-fn tied(a: f64, b: f64) -> bool {
-    (a - b).abs() <= 1e-9 * a.abs().max(b.abs()) + 1e-15
+fn reset_worst() {
+    WORST.with(|w| w.set(0.0));
+}
+
+/// Reference scores this close are a tie: either order is accepted; f32 paths also accept a
+/// near-tie within `near`.
+fn tied_tol(a: f64, b: f64, near: f64) -> bool {
+    (a - b).abs() <= 1e-9 * a.abs().max(b.abs()) + 1e-15 || (a - b).abs() <= near
 }
 
 fn run(req: &Req) -> RankOutcome {
-    let out = rank(&req.view(), &EngineOptions::default())
-        .unwrap_or_else(|e| panic!("engine failed: {e}\n{req:?}"));
+    run_path(req, &Path::default_path())
+}
+
+fn run_path(req: &Req, path: &Path) -> RankOutcome {
+    let (out, profile) = rank_profiled(&req.view(), &path.opts, &path.tuning)
+        .unwrap_or_else(|e| panic!("engine failed: {e}\n{path:?}\n{req:?}"));
+    if let Some(space) = path.tuning.space {
+        assert_eq!(profile.space, Some(space));
+    }
+    if let Some(precision) = path.tuning.precision {
+        assert_eq!(profile.precision, Some(precision));
+    }
     assert_eq!(out.mode, ComputeMode::Exact);
     assert!(out.timings.compute_us >= 0.0);
     out
@@ -474,7 +568,12 @@ fn assert_sorted(out: &RankOutcome, label: &str) {
 /// Compares the engine's ranking and picks with the reference's greedy loop. At each step the
 /// reference follows the engine's pick after checking it is (within ties) the reference's best.
 fn check_against_reference(req: &Req, label: &str) {
-    let out = run(req);
+    check_path(req, label, &Path::default_path());
+}
+
+/// [`check_against_reference`] for one engine path.
+fn check_path(req: &Req, label: &str, path: &Path) {
+    let out = run_path(req, path);
     assert_sorted(&out, label);
     let r = Reference::new(req);
     let objective = req.params.objective;
@@ -494,11 +593,18 @@ fn check_against_reference(req: &Req, label: &str) {
             for (step, &pick) in out.picks.iter().enumerate() {
                 let scores = r.task_scores(&r.block_gains(objective, &s));
                 let score_of = |t: u32| scores.iter().find(|x| x.0 == t).unwrap().1;
+                let best = scores.iter().map(|x| x.1).fold(f64::NEG_INFINITY, f64::max);
+                // f32 paths: differences below tol × the step's top score are round-off.
+                let near = if path.is_f32() {
+                    path.tol * best.abs()
+                } else {
+                    0.0
+                };
                 if step == 0 {
                     for e in &out.ranking {
                         let rs = score_of(e.task);
                         assert!(
-                            close(e.score, rs),
+                            close_tol(e.score, rs, path.tol, near),
                             "{label}: task {} score {} vs reference {rs}",
                             e.task,
                             e.score
@@ -507,17 +613,16 @@ fn check_against_reference(req: &Req, label: &str) {
                     for w in out.ranking.windows(2) {
                         let (a, b) = (score_of(w[0].task), score_of(w[1].task));
                         assert!(
-                            a >= b || tied(a, b),
+                            a >= b || tied_tol(a, b, 2.0 * near),
                             "{label}: order {} ({a}) before {} ({b})",
                             w[0].task,
                             w[1].task
                         );
                     }
                 }
-                let best = scores.iter().map(|x| x.1).fold(f64::NEG_INFINITY, f64::max);
                 let mine = score_of(pick);
                 assert!(
-                    mine >= best || tied(mine, best),
+                    mine >= best || tied_tol(mine, best, 2.0 * near),
                     "{label}: step {step} picked {pick} ({mine}), reference best {best}: {scores:?}"
                 );
                 s.extend(r.pick_rows(pick));
@@ -646,7 +751,16 @@ fn info_objectives() -> [Objective; 3] {
 /// scales of 1e-6 and 1e6 (normalised).
 #[test]
 fn adversarial_requests_match_dense_reference() {
+    for (label, req) in adversarial_cases() {
+        check_against_reference(&req, &label);
+    }
+    report_worst("adversarial requests");
+}
+
+/// The requests of [`adversarial_requests_match_dense_reference`], labelled.
+fn adversarial_cases() -> Vec<(String, Req)> {
     let mut rng = SplitMix(7);
+    let mut cases = Vec::new();
     for objective in info_objectives() {
         let o = objective.name();
 
@@ -657,7 +771,7 @@ fn adversarial_requests_match_dense_reference() {
         req.cond.extend(&c);
         let t0: Vec<f64> = req.targets[..6].iter().map(|&x| x as f64).collect();
         req.push_block(0, &[t0.clone(), t0.clone(), t0], None);
-        check_against_reference(&req, &format!("duplicates {o}"));
+        cases.push((format!("duplicates {o}"), req.clone()));
 
         // nearly collinear rows: one direction plus 1e-6 perturbations
         let mut req = Req::empty(
@@ -688,7 +802,7 @@ fn adversarial_requests_match_dense_reference() {
                 .collect();
             req.push_block(t, &rows, None);
         }
-        check_against_reference(&req, &format!("collinear {o}"));
+        cases.push((format!("collinear {o}"), req.clone()));
 
         // zero-norm candidate rows: inside a block, and a block made only of zeros
         let mut req = base_request(&mut rng, objective, 3);
@@ -702,7 +816,7 @@ fn adversarial_requests_match_dense_reference() {
             &[vec![0.0; 6], vec![0.0; 6]],
             Some(0.7),
         );
-        check_against_reference(&req, &format!("zero rows {o}"));
+        cases.push((format!("zero rows {o}"), req.clone()));
 
         // a block identical to the conditioning rows
         let mut req = base_request(&mut rng, objective, 5);
@@ -712,7 +826,7 @@ fn adversarial_requests_match_dense_reference() {
             .map(|r| r.iter().map(|&x| x as f64).collect())
             .collect();
         req.push_block(1, &cond, Some(2.0));
-        check_against_reference(&req, &format!("block = conditioning {o}"));
+        cases.push((format!("block = conditioning {o}"), req.clone()));
 
         // rows whose norms differ by 1e6
         let mut req = base_request(&mut rng, objective, 4);
@@ -723,15 +837,15 @@ fn adversarial_requests_match_dense_reference() {
                 *x *= 1e-3;
             }
         }
-        check_against_reference(&req, &format!("mixed norms {o}"));
+        cases.push((format!("mixed norms {o}"), req.clone()));
 
         // overall scales (normalize on)
         let base = base_request(&mut rng, objective, 4);
         for s in [1e-6f32, 1e6] {
-            check_against_reference(&base.scaled(s), &format!("scale {s} {o}"));
+            cases.push((format!("scale {s} {o}"), base.scaled(s)));
         }
     }
-    report_worst("adversarial requests");
+    cases
 }
 
 /// Two tasks with identical blocks tie exactly in the reference; the engine ranks and picks the
@@ -1121,6 +1235,359 @@ fn thread_count_does_not_change_results() {
             assert!((x.score - y.score).abs() <= 1e-12 * x.score.abs());
         }
     }
+}
+
+/// Every engine path (weight and function space, f64 and f32 cross products, 1 and 2
+/// threads, with panels, target chunks and transform buffers small enough to use several of
+/// each) on random requests over d ∈ {3, 17, 64}, n_D ∈ {0, small, > d}, B ∈ {1, 3, 5}
+/// (so rank-m updates and bordering of the factor after picks), normalize on and off.
+#[test]
+fn every_path_matches_dense_reference() {
+    for path in all_paths() {
+        reset_worst();
+        let mut rng = SplitMix(20_260_101);
+        let mut cases = 0;
+        for d in [3usize, 17, 64] {
+            for n_d_kind in 0..3 {
+                for objective in info_objectives() {
+                    for normalize in [true, false] {
+                        let n_d = match n_d_kind {
+                            0 => 0,
+                            1 => 1 + rng.below(5),
+                            _ => d + 1 + rng.below(10),
+                        };
+                        let batch = [1, 3, 5][cases % 3];
+                        let req = random_request(&mut rng, d, n_d, objective, normalize, batch);
+                        let label = format!(
+                            "{path:?} case {cases}: d={d} n_D={n_d} {} normalize={normalize} B={batch}",
+                            objective.name()
+                        );
+                        check_path(&req, &label, &path);
+                        cases += 1;
+                    }
+                }
+            }
+        }
+        let t = path.tuning;
+        report_worst(&format!(
+            "{:?} {:?} threads={}",
+            t.space.unwrap(),
+            t.precision.unwrap(),
+            path.opts.threads
+        ));
+    }
+}
+
+/// The adversarial requests on every path: f64 paths to 1e-6, f32 paths to 1e-4 of the score
+/// or of the step's top score.
+#[test]
+fn adversarial_requests_match_on_every_path() {
+    for path in all_paths() {
+        reset_worst();
+        for (label, req) in adversarial_cases() {
+            check_path(&req, &format!("{label} {path:?}"), &path);
+        }
+        let t = path.tuning;
+        report_worst(&format!(
+            "adversarial {:?} {:?} threads={}",
+            t.space.unwrap(),
+            t.precision.unwrap(),
+            path.opts.threads
+        ));
+    }
+}
+
+/// A request too large for the dense reference (N = 3000, R = 400 in 16 blocks, d = 96,
+/// n_D = 150, B = 3) but with real panel, chunk and thread splits: every path agrees with
+/// weight-space f64 on one thread, f64 paths to 1e-9, f32 paths to 1e-4, and all pick the same
+/// tasks unless the scores are within the f32 tolerance.
+#[test]
+fn paths_agree_on_a_mid_size_request() {
+    let (t, n, d, n_d, blocks, m) = (8usize, 3000usize, 96usize, 150usize, 16usize, 25usize);
+    let mut rng = SplitMix(77);
+    let centers: Vec<Vec<f64>> = (0..t)
+        .map(|_| (0..d).map(|_| rng.normal()).collect())
+        .collect();
+    let mut req = Req::empty(
+        d,
+        RankParams {
+            objective: Objective::Amf,
+            batch_size: 3,
+            n_tasks: t as u32,
+            ..RankParams::default()
+        },
+    );
+    for a in 0..n {
+        req.targets.extend(
+            jitter(&mut rng, &centers[a % t], 1.0)
+                .iter()
+                .map(|&x| x as f32),
+        );
+    }
+    for a in 0..n_d {
+        req.cond.extend(
+            jitter(&mut rng, &centers[(a * 3) % t], 1.0)
+                .iter()
+                .map(|&x| x as f32),
+        );
+    }
+    for b in 0..blocks {
+        let rows: Vec<Vec<f64>> = (0..m)
+            .map(|_| jitter(&mut rng, &centers[b % t], 1.0))
+            .collect();
+        req.push_block((b % t) as u32, &rows, None);
+    }
+    req.target_weights = Some((0..n).map(|_| rng.unif() as f32).collect());
+    req.target_tasks = Some((0..n).map(|a| (a % t) as u32).collect());
+    let base = Path {
+        tuning: Tuning {
+            space: Some(Space::Weight),
+            precision: Some(Precision::F64),
+            ..Tuning::default()
+        },
+        opts: EngineOptions { threads: 1 },
+        tol: EXACT_TOL,
+    };
+    for objective in info_objectives() {
+        req.params.objective = objective;
+        let expect = run_path(&req, &base);
+        let top = expect.ranking[0].score;
+        for mut path in all_paths() {
+            path.tuning.panel_bytes = d * 8 * 120;
+            path.tuning.target_chunk = 256;
+            path.tuning.transform_columns = 64;
+            let out = run_path(&req, &path);
+            let tol = if path.is_f32() { F32_TOL } else { 1e-9 };
+            let label = format!("{} {path:?}", objective.name());
+            for e in &expect.ranking {
+                let got = out.ranking.iter().find(|x| x.task == e.task).unwrap();
+                assert!(
+                    (got.score - e.score).abs() <= tol * e.score.abs().max(top * 1e-3),
+                    "{label}: task {} score {} vs {}",
+                    e.task,
+                    got.score,
+                    e.score
+                );
+            }
+            if out.picks != expect.picks {
+                // only acceptable at a near-tie of the first differing step's top scores
+                let gap = (expect.ranking[0].score - expect.ranking[1].score).abs();
+                assert!(
+                    path.is_f32() && gap <= 2.0 * tol * top,
+                    "{label}: picks {:?} vs {:?}",
+                    out.picks,
+                    expect.picks
+                );
+            }
+            for (a, b) in out.diagnostics.iter().zip(&expect.diagnostics) {
+                assert!(
+                    (a.mean_posterior_variance - b.mean_posterior_variance).abs()
+                        <= 1e-9 * b.mean_posterior_variance
+                );
+            }
+        }
+    }
+}
+
+/// Ill-conditioned requests, where f32 round-off is amplified: embeddings concentrated on a
+/// few shared directions (task centres of norm ~√d·`signal` plus unit noise), many
+/// conditioning rows on the same directions and ρ² = 0.01, so that P = I + ΨᵀΨ/ρ² has
+/// eigenvalues spread over ~`n_D·signal²/ρ²`. f32 must stay within 1e-4 of f64 there too.
+#[test]
+fn f32_stays_within_tolerance_on_ill_conditioned_requests() {
+    let (t, n, d, blocks, m) = (4usize, 1500usize, 48usize, 8usize, 10usize);
+    for (signal, n_d) in [(3.0, 200usize), (10.0, 400), (100.0, 600)] {
+        let mut rng = SplitMix(5);
+        let centers: Vec<Vec<f64>> = (0..t)
+            .map(|_| (0..d).map(|_| signal * rng.normal()).collect())
+            .collect();
+        let mut req = Req::empty(
+            d,
+            RankParams {
+                objective: Objective::Amf,
+                noise_var: 0.01,
+                batch_size: 3,
+                n_tasks: t as u32,
+                ..RankParams::default()
+            },
+        );
+        for a in 0..n {
+            req.targets.extend(
+                jitter(&mut rng, &centers[a % t], 1.0)
+                    .iter()
+                    .map(|&x| x as f32),
+            );
+        }
+        for a in 0..n_d {
+            req.cond.extend(
+                jitter(&mut rng, &centers[a % t], 1.0)
+                    .iter()
+                    .map(|&x| x as f32),
+            );
+        }
+        for b in 0..blocks {
+            let rows: Vec<Vec<f64>> = (0..m)
+                .map(|_| jitter(&mut rng, &centers[b % t], 1.0))
+                .collect();
+            req.push_block((b % t) as u32, &rows, None);
+        }
+        for objective in [Objective::Amf, Objective::Vtl] {
+            req.params.objective = objective;
+            for space in [Space::Weight, Space::Function] {
+                let f64_path = Path::forced(space, Precision::F64, 2);
+                let f32_path = Path::forced(space, Precision::F32, 2);
+                let a = run_path(&req, &f64_path);
+                let b = run_path(&req, &f32_path);
+                let top = a.ranking[0].score;
+                let mut worst = 0.0f64;
+                for e in &a.ranking {
+                    let got = b.ranking.iter().find(|x| x.task == e.task).unwrap();
+                    let rel = (got.score - e.score).abs() / e.score.abs().max(top * F32_TOL);
+                    worst = worst.max(rel);
+                }
+                println!(
+                    "signal {signal} n_D {n_d} {} {space:?}: f32 vs f64 worst relative score difference {worst:.2e}",
+                    objective.name()
+                );
+                assert!(worst <= F32_TOL, "signal {signal} {space:?}: {worst:e}");
+                if a.picks != b.picks {
+                    let gap = (a.ranking[0].score - a.ranking[1].score).abs();
+                    assert!(
+                        gap <= 2.0 * F32_TOL * top,
+                        "picks {:?} vs {:?}",
+                        b.picks,
+                        a.picks
+                    );
+                }
+            }
+        }
+    }
+}
+
+/// A request for the sampling tests: T = 4 tasks, N targets with random weights (one task has
+/// only 3 targets), R = 12 blocks of 8 in d = 24, n_D = 30, B = 3.
+fn sampling_request(n: usize, seed: u64) -> Req {
+    let (t, d, blocks, m) = (4usize, 24usize, 12usize, 8usize);
+    let mut rng = SplitMix(seed);
+    let centers: Vec<Vec<f64>> = (0..t)
+        .map(|_| (0..d).map(|_| rng.normal()).collect())
+        .collect();
+    let mut req = Req::empty(
+        d,
+        RankParams {
+            objective: Objective::Amf,
+            batch_size: 3,
+            n_tasks: t as u32,
+            seed: 9,
+            ..RankParams::default()
+        },
+    );
+    let mut tasks = Vec::new();
+    for a in 0..n {
+        let task = if a < 3 { 3 } else { a % 3 };
+        tasks.push(task as u32);
+        req.targets.extend(
+            jitter(&mut rng, &centers[task], 1.0)
+                .iter()
+                .map(|&x| x as f32),
+        );
+    }
+    req.target_tasks = Some(tasks);
+    req.target_weights = Some((0..n).map(|_| (0.1 + rng.unif()) as f32).collect());
+    for a in 0..30 {
+        req.cond.extend(
+            jitter(&mut rng, &centers[a % t], 1.0)
+                .iter()
+                .map(|&x| x as f32),
+        );
+    }
+    for b in 0..blocks {
+        let rows: Vec<Vec<f64>> = (0..m)
+            .map(|_| jitter(&mut rng, &centers[b % t], 1.0))
+            .collect();
+        req.push_block((b % t) as u32, &rows, None);
+    }
+    req
+}
+
+/// Cross-product cost B·2·N·R·d of a request.
+fn exact_cost(req: &Req) -> f64 {
+    f64::from(req.params.batch_size.max(1)) * 2.0 * (req.n_targets() * req.n_cands() * req.d) as f64
+}
+
+/// A budget at or above the exact cost changes nothing: same picks, same scores, no report.
+#[test]
+fn budget_above_the_cost_is_exact() {
+    let req = sampling_request(600, 1);
+    let exact = run(&req);
+    for budget in [exact_cost(&req), 1e30] {
+        let path = Path {
+            tuning: Tuning {
+                exact_budget_flops: Some(budget),
+                ..Tuning::default()
+            },
+            ..Path::default_path()
+        };
+        let (out, profile) = rank_profiled(&req.view(), &path.opts, &path.tuning).unwrap();
+        assert!(profile.sampling.is_none());
+        assert_eq!((&out.ranking, &out.picks), (&exact.ranking, &exact.picks));
+        for (a, b) in out.diagnostics.iter().zip(&exact.diagnostics) {
+            assert_eq!(a.mean_posterior_variance, b.mean_posterior_variance);
+        }
+    }
+}
+
+/// Below the budget the targets are sampled: the draws fit the budget, the small task is taken
+/// whole, diagnostics stay exact, and over 12 seeds the sampled first-step scores fall within
+/// 4 standard errors of the exact ones (and mostly within 2).
+#[test]
+fn sampled_scores_are_within_their_standard_errors() {
+    let mut within_2 = 0;
+    let mut total = 0;
+    for seed in 0..12u64 {
+        let mut req = sampling_request(3000, 100 + seed);
+        req.params.seed = seed;
+        let exact = run(&req);
+        let budget = exact_cost(&req) / 10.0;
+        let tuning = Tuning {
+            exact_budget_flops: Some(budget),
+            ..Tuning::default()
+        };
+        let (out, profile) =
+            rank_profiled(&req.view(), &EngineOptions::default(), &tuning).unwrap();
+        let report = profile.sampling.expect("sampled");
+        assert!(
+            report.sampled_targets <= 300 + 8,
+            "{}",
+            report.sampled_targets
+        );
+        assert!(report.exact_flops > budget);
+        assert_eq!((report.strata, report.exact_strata), (4, 1));
+        assert!((0.0..=1.0).contains(&report.top_pick_confidence));
+        assert_eq!(out.picks.len(), 3);
+        for e in &exact.ranking {
+            let est = report.scores.iter().find(|x| x.task == e.task).unwrap();
+            let got = out.ranking.iter().find(|x| x.task == e.task).unwrap();
+            assert_eq!(got.score, est.score);
+            assert!(
+                est.stderr > 0.0 && est.stderr < 0.5 * e.score,
+                "{est:?} vs {e:?}"
+            );
+            let z = (est.score - e.score) / est.stderr;
+            assert!(z.abs() < 4.0, "seed {seed}: task {} z = {z}", e.task);
+            within_2 += usize::from(z.abs() < 2.0);
+            total += 1;
+        }
+        for (a, b) in out.diagnostics.iter().zip(&exact.diagnostics) {
+            assert_eq!(a.n_targets, b.n_targets);
+            assert!((a.mean_posterior_variance - b.mean_posterior_variance).abs() <= 1e-12);
+        }
+    }
+    println!("sampling: {within_2} of {total} scores within 2 standard errors of the exact ones");
+    assert!(
+        within_2 * 10 >= total * 8,
+        "{within_2} of {total} within 2 standard errors"
+    );
 }
 
 /// One timed run at the size of the lead's benchmark (T=10, N=20000, R=5000 in 100 blocks of

@@ -10,10 +10,12 @@ use amf_bridge::outcome::RankedTask;
 use amf_bridge::view::Objective;
 
 use super::error::EngineError;
-use super::gains::GainEvaluator;
+use super::gains::{self, GainEvaluator};
 use super::posterior::Posterior;
 use super::problem::Problem;
+use super::profile::Profile;
 use super::rng::SplitMix64;
+use super::sampling::{self, Sample};
 use super::scores;
 
 /// Ranking (first-step scores), picks, and v_a before any pick when asked for.
@@ -24,12 +26,15 @@ pub(crate) struct Selection {
 }
 
 /// Greedy batch for `amf`, `vtl` or `uncertainty`, starting from `post` (the posterior given the
-/// request's conditioning rows).
+/// request's conditioning rows). With `sample` (p's targets are that sample), the first step
+/// also estimates the scores' standard errors into `profile.sampling`.
 pub(crate) fn greedy(
     p: &Problem<'_>,
     objective: Objective,
     mut post: Posterior,
     want_target_variances: bool,
+    sample: Option<&Sample>,
+    profile: &mut Profile,
 ) -> Result<Selection, EngineError> {
     let batch = p.req.params.batch_size as usize;
     let mut selection = Selection {
@@ -39,22 +44,47 @@ pub(crate) fn greedy(
     };
     if p.ranked_tasks().is_empty() {
         if want_target_variances {
-            selection.target_variances = Some(super::gains::target_variances(p, &post)?);
+            selection.target_variances = Some(gains::initial_variances(p, &post, profile)?);
         }
         return Ok(selection);
     }
-    let evaluator = GainEvaluator::new(p, objective);
+    let mut evaluator = GainEvaluator::new(p, objective, &post, profile)?;
+    if want_target_variances {
+        selection.target_variances = Some(match evaluator.variances() {
+            Some(v) => v.to_vec(),
+            None => gains::initial_variances(p, &post, profile)?,
+        });
+    }
+    let split = sample.map(|_| scores::task_split(p));
     // At least one scoring step, so that a request for zero picks still gets its ranking.
     for step in 0..batch.max(1) {
         let started = std::time::Instant::now();
-        let out = evaluator.evaluate(&post, step == 0 && want_target_variances)?;
+        let out = evaluator.evaluate(&post, split.as_ref().filter(|_| step == 0), profile)?;
+        profile.steps += 1;
         let task_scores = scores::task_scores(p, &out.gains);
         let Some(pick) = scores::best(&task_scores) else {
             break;
         };
         if step == 0 {
+            if let (Some(sample), Some(h), Some(report)) =
+                (sample, out.per_target.as_deref(), profile.sampling.as_mut())
+            {
+                let values: Vec<f64> = task_scores.iter().map(|t| t.score).collect();
+                let stderr = sampling::standard_errors(sample, h, values.len());
+                let best = task_scores.iter().position(|t| t.task == pick).unwrap_or(0);
+                report.top_pick_confidence =
+                    sampling::top_pick_confidence(sample, h, &values, best);
+                report.scores = task_scores
+                    .iter()
+                    .zip(stderr)
+                    .map(|(t, se)| super::profile::TaskEstimate {
+                        task: t.task,
+                        score: t.score,
+                        stderr: se,
+                    })
+                    .collect();
+            }
             selection.ranking = scores::ranking(task_scores);
-            selection.target_variances = out.target_variances;
         }
         if step == batch {
             break;
@@ -62,7 +92,7 @@ pub(crate) fn greedy(
         selection.picks.push(pick);
         if step + 1 < batch {
             if let Some(b) = p.pick_block(pick) {
-                post.observe(p.req.candidates, p.blocks[b].clone(), "candidates")?;
+                evaluator.observe_pick(&mut post, b, profile)?;
             }
         }
         tracing::debug!(

@@ -42,20 +42,27 @@ pub(crate) fn feature_scale(
     Ok(scale)
 }
 
-/// κ = mean over rows of ‖φ‖², accumulated in f64 (f32 squares of large values overflow).
+/// κ = mean over rows of ‖φ‖², accumulated in f64 (f32 squares of large values overflow) in
+/// eight independent lanes, so that the compiler vectorises it (one serial f64 sum over the
+/// N×d entries was 30–80 ms for W1, more than the whole conditioning).
 fn mean_squared_norm(rows: MatrixView<'_, f32>) -> f64 {
     if rows.rows == 0 {
         return 0.0;
     }
-    let total: f64 = rows
-        .data
-        .iter()
-        .map(|&x| {
+    let mut lanes = [0.0f64; 8];
+    let mut chunks = rows.data.chunks_exact(8);
+    for c in &mut chunks {
+        for (acc, &x) in lanes.iter_mut().zip(c) {
             let x = f64::from(x);
-            x * x
-        })
+            *acc += x * x;
+        }
+    }
+    let tail: f64 = chunks
+        .remainder()
+        .iter()
+        .map(|&x| f64::from(x) * f64::from(x))
         .sum();
-    total / rows.rows as f64
+    (lanes.iter().sum::<f64>() + tail) / rows.rows as f64
 }
 
 /// Writes ψ of rows `rows` of `src` into the leading `rows.len()` columns of `dst` (`d × ≥ len`).

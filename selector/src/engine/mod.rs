@@ -1,42 +1,67 @@
 //! The exact engine of amf-selector: a validated [`RankRequestView`] in, a [`RankOutcome`] out,
 //! with the semantics of DESIGN.md §3.
 //!
-//! Formulation (weight space, whitened): with kernel features ψ = sqrt(σ_p²/κ)·φ, the posterior
-//! precision of the linear model's weights is P = I + Ψ_DᵀΨ_D/ρ² = L Lᵀ, and the posterior
-//! covariance of any two rows is z(x)ᵀz(y) with z = L⁻¹ψ. Gains of a block need only the
-//! whitened candidates, an m×m Cholesky per block, and whitened targets streamed in chunks; no
-//! N×N (or N×R) matrix is ever formed.
+//! Formulation: with kernel features ψ = sqrt(σ_p²/κ)·φ, the GP is a Bayesian linear model
+//! whose posterior after observed rows O has precision P = I + Ψ_OᵀΨ_O/ρ², and the posterior
+//! covariance of two rows is ψ(x)ᵀP⁻¹ψ(y). Observing a block b of candidate rows lowers target
+//! a's variance by red_ab = ‖Ŵ_bᵀφ_a‖² with Ŵ_b = s·P⁻¹Ψ_b L_b⁻ᵀ (L_b the Cholesky factor of
+//! the block's m×m posterior Gram plus noise). So each greedy step is: transform the
+//! candidates, a panel at a time (f64), then one large GEMM of the raw f32 targets against
+//! each panel (f32 or f64), streamed in chunks over the cores. No N×N, N×R or transformed N×d
+//! matrix is ever formed.
 //!
 //! Modules, one job each:
-//! - `problem`: the request prepared for computation (block ranges, ω, scale, parallelism);
+//! - `problem`: the request prepared for computation (block ranges, ω, scale, parallelism,
+//!   plan);
+//! - `plan`: cost model (weight vs function space), precision, panels; [`Tuning`];
 //! - `kernel`: κ and the f32 → scaled f64 feature columns;
-//! - `dense`: padded column-major buffers as faer views;
-//! - `posterior`: P, its Cholesky factor, whitening, conditioning on more rows;
-//! - `gains`: per-block gains of `amf`, `vtl`, `uncertainty`;
+//! - `dense`: padded column-major buffers as faer views; `elem`: f32/f64 behind one trait;
+//! - `posterior`: P⁻¹ in weight space (d×d Cholesky, rank-m updates) or function space
+//!   (kernel-matrix Cholesky, bordering);
+//! - `variances`: v_a of every target, once;
+//! - `candidates`: per step and panel, Ŵ_b and the blocks' own variances;
+//! - `cross`: the streamed target × panel GEMMs and the per-block gain reductions;
+//! - `gains`: per-step gains of `amf`, `vtl`, `uncertainty`, and what a pick changes;
+//! - `moment`: `vtl` through the target second moment when N > d;
+//! - `sampling`: beyond the exact budget, a weighted task-stratified sample of the targets;
 //! - `scores`: block gains → task scores, ranking order and tie-breaks;
 //! - `greedy`: the greedy batch, and the `uniform` and `rebalance` policies;
 //! - `rng`: SplitMix64 for `uniform`;
 //! - `diagnostics`: per-task posterior variance of the targets;
-//! - `parallel`: chunked work over scoped threads.
+//! - `parallel`: chunked work over scoped threads, claimed dynamically, combined in order;
+//! - `cpu`: the vector-state fix-up after faer's GEMM kernels;
+//! - `profile`: per-phase time and flops ([`Profile`]).
 
+mod candidates;
+pub(crate) mod cpu;
+mod cross;
 mod dense;
 mod diagnostics;
+mod elem;
 mod error;
 mod gains;
 mod greedy;
 mod kernel;
+mod moment;
 mod parallel;
+mod plan;
 mod posterior;
 mod problem;
+mod profile;
 mod rng;
+mod sampling;
 mod scores;
+mod variances;
 
 use std::time::Instant;
 
 use amf_bridge::outcome::{ComputeMode, RankOutcome, Timings};
-use amf_bridge::view::{Objective, RankRequestView};
+use amf_bridge::view::{MatrixView, Objective, RankRequestView};
 
 pub use error::{EngineError, EngineErrorKind};
+pub use plan::{Precision, Tuning};
+pub use posterior::Space;
+pub use profile::{PhaseStat, Phases, Profile, SamplingReport, TaskEstimate};
 
 use posterior::Posterior;
 use problem::Problem;
@@ -62,14 +87,35 @@ impl Default for EngineOptions {
 /// target norms under `normalize`, all-zero target weights), `Numerical` when a factorisation
 /// fails or a gain is not finite.
 pub fn rank(req: &RankRequestView<'_>, opts: &EngineOptions) -> Result<RankOutcome, EngineError> {
+    rank_profiled(req, opts, &Tuning::default()).map(|(outcome, _)| outcome)
+}
+
+/// [`rank`] with explicit [`Tuning`], also returning where the time went.
+pub fn rank_profiled(
+    req: &RankRequestView<'_>,
+    opts: &EngineOptions,
+    tuning: &Tuning,
+) -> Result<(RankOutcome, Profile), EngineError> {
     let started = Instant::now();
-    let p = Problem::new(req, opts)?;
+    let mut profile = Profile::default();
+    let p = Problem::new(req, opts, tuning)?;
+    profile::add(&mut profile.phases.setup, started, 0.0);
+    profile.space = Some(p.space);
+    profile.precision = Some(p.precision);
+    profile.cost_weight_space = p.cost.0;
+    profile.cost_function_space = p.cost.1;
     let want_variances = req.target_tasks.is_some();
     let objective = req.params.objective;
 
     let selection = match objective {
         Objective::Amf | Objective::Vtl | Objective::Uncertainty => {
-            greedy::greedy(&p, objective, conditioned_posterior(&p)?, want_variances)?
+            let post = conditioned_posterior(&p, &mut profile)?;
+            let per_target =
+                objective == Objective::Amf || (objective == Objective::Vtl && !p.vtl_moment);
+            match sampling::sample_size(&p, tuning.exact_budget_flops, per_target) {
+                None => greedy::greedy(&p, objective, post, want_variances, None, &mut profile)?,
+                Some(draws) => sampled(&p, objective, post, want_variances, draws, &mut profile)?,
+            }
         }
         Objective::Uniform | Objective::Rebalance => {
             let mut s = if objective == Objective::Uniform {
@@ -78,8 +124,8 @@ pub fn rank(req: &RankRequestView<'_>, opts: &EngineOptions) -> Result<RankOutco
                 greedy::rebalance(&p)
             };
             if want_variances {
-                s.target_variances =
-                    Some(gains::target_variances(&p, &conditioned_posterior(&p)?)?);
+                let post = conditioned_posterior(&p, &mut profile)?;
+                s.target_variances = Some(gains::initial_variances(&p, &post, &mut profile)?);
             }
             s
         }
@@ -89,28 +135,76 @@ pub fn rank(req: &RankRequestView<'_>, opts: &EngineOptions) -> Result<RankOutco
         req.target_tasks,
         selection.target_variances.as_deref(),
     );
-    Ok(RankOutcome {
+    profile.total_seconds = started.elapsed().as_secs_f64();
+    tracing::debug!(?profile, "ranking profile");
+    let outcome = RankOutcome {
         ranking: selection.ranking,
         picks: selection.picks,
         diagnostics,
         mode: ComputeMode::Exact,
         timings: Timings {
-            compute_us: started.elapsed().as_secs_f64() * 1e6,
+            compute_us: profile.total_seconds * 1e6,
             ..Timings::default()
         },
-    })
+    };
+    Ok((outcome, profile))
+}
+
+/// The greedy batch over a weighted sample of `draws` target rows (beyond the exact budget);
+/// the diagnostics stay exact (one pass over all targets).
+fn sampled(
+    p: &Problem<'_>,
+    objective: Objective,
+    post: Posterior,
+    want_variances: bool,
+    draws: usize,
+    profile: &mut Profile,
+) -> Result<greedy::Selection, EngineError> {
+    let started = Instant::now();
+    let sample = sampling::draw(p, draws);
+    let n = sample.rows.len();
+    let view = MatrixView::new(&sample.data, n, p.dim)
+        .ok_or_else(|| EngineError::numerical("targets", "internal error: sample shape"))?;
+    let sp = p.with_targets(view, sample.weights.clone());
+    let (r, d) = (p.req.candidates.rows as f64, p.dim as f64);
+    let steps = (p.req.params.batch_size as f64).max(1.0);
+    profile.sampling = Some(SamplingReport {
+        budget_flops: p.tuning.exact_budget_flops.unwrap_or(f64::INFINITY),
+        exact_flops: steps * 2.0 * p.targets.rows as f64 * r * d,
+        sampled_targets: n,
+        total_targets: p.targets.rows,
+        strata: sample.stratum_draws.iter().filter(|&&k| k > 0).count(),
+        exact_strata: sample.stratum_exact.iter().filter(|&&e| e).count(),
+        ..SamplingReport::default()
+    });
+    profile::add(&mut profile.phases.setup, started, 0.0);
+    let variances = if want_variances {
+        Some(gains::initial_variances(p, &post, profile)?)
+    } else {
+        None
+    };
+    let mut selection = greedy::greedy(&sp, objective, post, false, Some(&sample), profile)?;
+    selection.target_variances = variances;
+    Ok(selection)
 }
 
 /// The posterior given the request's conditioning rows.
-fn conditioned_posterior(p: &Problem<'_>) -> Result<Posterior, EngineError> {
+fn conditioned_posterior(p: &Problem<'_>, profile: &mut Profile) -> Result<Posterior, EngineError> {
     let started = Instant::now();
-    let mut post = Posterior::prior(p.dim, p.scale, p.noise, p.big_par);
+    let mut post = Posterior::prior(p.space, p.dim, p.noise);
     let rows = p.req.conditioning.rows;
-    post.observe(p.req.conditioning, 0..rows, "conditioning")?;
-    tracing::debug!(
-        rows,
-        elapsed_us = started.elapsed().as_secs_f64() * 1e6,
-        "conditioned posterior"
-    );
+    post.observe_rows(
+        p.req.conditioning,
+        0..rows,
+        p.scale,
+        "conditioning",
+        p.big_par,
+    )?;
+    let flops = if rows > 0 {
+        plan::observe_flops(p.space, 0, p.dim, rows)
+    } else {
+        0.0
+    };
+    profile::add(&mut profile.phases.conditioning, started, flops);
     Ok(post)
 }

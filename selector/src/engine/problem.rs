@@ -3,27 +3,33 @@
 //! Validation (in amf-bridge) has already checked the wire invariants; this module re-checks
 //! the few that would otherwise turn into an out-of-bounds panic (cheap, O(N + R + K)), and
 //! derives what every objective needs: block row ranges, the blocks of each task, normalised
-//! target weights ω, the kernel feature scale and the parallelism to use.
+//! target weights ω, the kernel feature scale, the parallelism to use, and the plan (space,
+//! precision, `vtl` route; see [`super::plan`]).
 
 use std::ops::Range;
 
-use amf_bridge::view::{MatrixView, RankRequestView};
+use amf_bridge::view::{MatrixView, Objective, RankRequestView};
 use faer::Par;
 
 use super::error::EngineError;
 use super::kernel;
+use super::plan::{self, Precision, Sizes, Tuning};
+use super::posterior::Space;
 use super::EngineOptions;
 
 /// A request prepared for computation.
 pub(crate) struct Problem<'a> {
     pub req: RankRequestView<'a>,
+    /// The target rows the gains are computed over: the request's, or a weighted sample of
+    /// them beyond the exact budget (see [`super::sampling`]).
+    pub targets: MatrixView<'a, f32>,
     /// Embedding dimension d.
     pub dim: usize,
     /// sqrt(σ_p²/κ) (see [`kernel`]).
     pub scale: f64,
     /// Demonstration noise ρ².
     pub noise: f64,
-    /// ω, normalised to sum to 1.
+    /// ω of `targets`, normalised to sum to 1.
     pub target_weights: Vec<f64>,
     /// Candidate rows of each block.
     pub blocks: Vec<Range<usize>>,
@@ -35,12 +41,22 @@ pub(crate) struct Problem<'a> {
     pub threads: usize,
     /// Parallelism for the large d×d factorisations and triangular solves.
     pub big_par: Par,
+    pub tuning: Tuning,
+    /// Representation of the posterior.
+    pub space: Space,
+    /// Precision of the cross products.
+    pub precision: Precision,
+    /// `vtl` through the target second moment instead of per target.
+    pub vtl_moment: bool,
+    /// Estimated flops of the space-dependent phases (weight, function).
+    pub cost: (f64, f64),
 }
 
 impl<'a> Problem<'a> {
     pub(crate) fn new(
         req: &RankRequestView<'a>,
         opts: &EngineOptions,
+        tuning: &Tuning,
     ) -> Result<Self, EngineError> {
         let req = *req;
         let dim = req.dim();
@@ -87,8 +103,38 @@ impl<'a> Problem<'a> {
         } else {
             Par::Seq
         };
+        let objective = req.params.objective;
+        let (n, r, d) = (n_targets as f64, req.candidates.rows as f64, dim as f64);
+        // The moment route pays R·d² + d³ per step (plus N·d² once); the per-target route N·R·d.
+        let vtl_moment = objective == Objective::Vtl && n * r * d > r * d * d + d * d * d;
+        let per_target =
+            matches!(objective, Objective::Amf) || (objective == Objective::Vtl && !vtl_moment);
+        let steps = (req.params.batch_size as usize).max(1);
+        let sizes = Sizes {
+            n_targets,
+            n_candidates: req.candidates.rows,
+            dim,
+            n_conditioning: req.conditioning.rows,
+            steps,
+            pick_rows: blocks.iter().map(|b| b.len()).max().unwrap_or(0),
+            target_variances: per_target || req.target_tasks.is_some(),
+        };
+        let space = tuning.space.unwrap_or_else(|| plan::choose_space(&sizes));
+        let cross_flops = if per_target {
+            steps as f64 * 2.0 * n * r * d
+        } else {
+            0.0
+        };
+        let precision = tuning
+            .precision
+            .unwrap_or(if cross_flops >= tuning.f32_min_flops {
+                Precision::F32
+            } else {
+                Precision::F64
+            });
         Ok(Self {
             req,
+            targets: req.targets,
             dim,
             scale,
             noise: req.params.noise_var,
@@ -98,7 +144,45 @@ impl<'a> Problem<'a> {
             task_blocks,
             threads,
             big_par,
+            tuning: *tuning,
+            space,
+            precision,
+            vtl_moment,
+            cost: (
+                plan::space_cost(&sizes, Space::Weight),
+                plan::space_cost(&sizes, Space::Function),
+            ),
         })
+    }
+
+    /// The same problem over other target rows with their (normalised) weights: a sample of
+    /// the request's targets (κ, the blocks and the plan stay those of the request).
+    pub(crate) fn with_targets<'b>(
+        &self,
+        targets: MatrixView<'b, f32>,
+        target_weights: Vec<f64>,
+    ) -> Problem<'b>
+    where
+        'a: 'b,
+    {
+        Problem {
+            req: self.req,
+            targets,
+            dim: self.dim,
+            scale: self.scale,
+            noise: self.noise,
+            target_weights,
+            blocks: self.blocks.clone(),
+            block_weights: self.block_weights.clone(),
+            task_blocks: self.task_blocks.clone(),
+            threads: self.threads,
+            big_par: self.big_par,
+            tuning: self.tuning,
+            space: self.space,
+            precision: self.precision,
+            vtl_moment: self.vtl_moment,
+            cost: self.cost,
+        }
     }
 
     /// Tasks with at least one block, ascending: the tasks that are ranked and can be picked.

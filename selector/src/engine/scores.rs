@@ -9,6 +9,7 @@ use std::cmp::Ordering;
 
 use amf_bridge::outcome::RankedTask;
 
+use super::cross::TaskSplit;
 use super::problem::Problem;
 
 /// Scores of the ranked tasks (those with a block), in ascending task id.
@@ -34,6 +35,29 @@ pub(crate) fn task_scores(p: &Problem<'_>, gains: &[f64]) -> Vec<RankedTask> {
             }
         })
         .collect()
+}
+
+/// The same weighted means as [`task_scores`], as per-block shares of task slots (ranked tasks
+/// in ascending id), for per-target task scores.
+pub(crate) fn task_split(p: &Problem<'_>) -> TaskSplit {
+    let mut block_slot = vec![(0, 0.0); p.blocks.len()];
+    let mut slot = 0;
+    for blocks in p.task_blocks.iter().filter(|b| !b.is_empty()) {
+        let w: f64 = blocks.iter().map(|&b| p.block_weights[b]).sum();
+        for &b in blocks {
+            let share = if w > 0.0 {
+                p.block_weights[b] / w
+            } else {
+                1.0 / blocks.len() as f64
+            };
+            block_slot[b] = (slot, share);
+        }
+        slot += 1;
+    }
+    TaskSplit {
+        block_slot,
+        tasks: slot,
+    }
 }
 
 /// Ranking order: higher score first, then smaller task id.
