@@ -14,3 +14,5 @@ echo "==> cargo test (release)"
 cargo test --release --workspace
 echo "==> pytest"
 AMF_SELECTOR_BIN="$PWD/target/release/amf-selector" .venv/bin/python -m pytest tests/python -q
+# The bounded fuzz run (scripts/fuzz.sh) is not part of CI yet: it has not been verified from a
+# clean clone within CI's time budget. Run it by hand: bash scripts/fuzz.sh 60

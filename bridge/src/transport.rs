@@ -1,6 +1,9 @@
 //! The iceoryx2 ports of a selector instance: QoS, creation on the selector side, opening on the
 //! client side. Every operation has its own error type that says what to do.
 
+use std::os::unix::fs::{DirBuilderExt, MetadataExt, PermissionsExt};
+use std::path::{Path, PathBuf};
+
 use iceoryx2::node::Node;
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
@@ -18,6 +21,14 @@ pub type RankServer = Server<Ipc, [u64], RequestHeader, [u64], ResponseHeader>;
 /// A client's port.
 pub type RankClient =
     iceoryx2::port::client::Client<Ipc, [u64], RequestHeader, [u64], ResponseHeader>;
+/// The request-response service of an instance, as a client opened it.
+pub type RankService = iceoryx2::service::port_factory::request_response::PortFactory<
+    Ipc,
+    [u64],
+    RequestHeader,
+    [u64],
+    ResponseHeader,
+>;
 
 /// Quality of service of an instance, fixed by the selector when it creates the services.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -161,6 +172,8 @@ pub enum OpenError {
 /// The ports a client holds.
 pub struct ClientPorts {
     pub names: ServiceNames,
+    /// The service itself: who serves it, and the clean-up of its dead nodes.
+    pub service: RankService,
     pub client: RankClient,
     pub request_ready: Notifier<Ipc>,
     pub response_ready: Listener<Ipc>,
@@ -215,9 +228,84 @@ impl ClientPorts {
             .map_err(|e| port_err(&names.response_ready, &e))?;
         Ok(Self {
             names,
+            service: rank,
             client,
             request_ready,
             response_ready,
         })
     }
+}
+
+/// Why iceoryx2's state directory is not safe to use.
+#[derive(Debug, thiserror::Error)]
+pub enum StateDirError {
+    #[error(
+        "{path} belongs to uid {owner}, not to this user (uid {me}): its owner could read, \
+         replace or remove the shared-memory state of this selector. Remove it (as its owner or \
+         root) and start again"
+    )]
+    ForeignOwner { path: String, owner: u32, me: u32 },
+    #[error("{path} is not a directory (a symbolic link or a file): iceoryx2's state must live in a real directory owned by this user")]
+    NotADirectory { path: String },
+    #[error("cannot inspect or restrict {path}: {detail}")]
+    Io { path: String, detail: String },
+}
+
+/// iceoryx2's root path (`/tmp/iceoryx2` unless an iceoryx2 config file says otherwise).
+pub fn iceoryx_root() -> PathBuf {
+    use iceoryx2::prelude::SemanticString;
+    let root = iceoryx2::config::Config::global_config().global.root_path();
+    let root = String::from_utf8_lossy(root.as_bytes()).into_owned();
+    match root.trim_end_matches('/') {
+        "" => PathBuf::from("/"),
+        trimmed => PathBuf::from(trimmed),
+    }
+}
+
+/// Makes iceoryx2's state directories owner-only, before and after they are used.
+///
+/// iceoryx2 creates its files owner-only (0600/0400) but its directories group-readable
+/// (0750) in a world-writable `/tmp`. This creates the root directory with mode 0700 when it
+/// does not exist yet, refuses a root (or its `nodes` and `services` subdirectories) that is a
+/// symbolic link or belongs to another user, and restricts those directories to 0700. Returns
+/// the directories it restricted, with their previous modes.
+pub fn secure_state_dirs() -> Result<Vec<(PathBuf, u32)>, StateDirError> {
+    let root = iceoryx_root();
+    let io = |path: &Path, e: std::io::Error| StateDirError::Io {
+        path: path.display().to_string(),
+        detail: e.to_string(),
+    };
+    match std::fs::DirBuilder::new().mode(0o700).create(&root) {
+        Ok(()) => {}
+        Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => {}
+        Err(e) => return Err(io(&root, e)),
+    }
+    let me = nix::unistd::geteuid().as_raw();
+    let mut restricted = Vec::new();
+    for dir in [root.clone(), root.join("nodes"), root.join("services")] {
+        let meta = match std::fs::symlink_metadata(&dir) {
+            Ok(meta) => meta,
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => continue,
+            Err(e) => return Err(io(&dir, e)),
+        };
+        if !meta.file_type().is_dir() {
+            return Err(StateDirError::NotADirectory {
+                path: dir.display().to_string(),
+            });
+        }
+        if meta.uid() != me {
+            return Err(StateDirError::ForeignOwner {
+                path: dir.display().to_string(),
+                owner: meta.uid(),
+                me,
+            });
+        }
+        let mode = meta.mode() & 0o7777;
+        if mode & 0o077 != 0 {
+            std::fs::set_permissions(&dir, std::fs::Permissions::from_mode(0o700))
+                .map_err(|e| io(&dir, e))?;
+            restricted.push((dir, mode));
+        }
+    }
+    Ok(restricted)
 }

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import ctypes
 import os
+import stat
 import threading
 import time
 from types import TracebackType
@@ -33,7 +34,13 @@ _PAYLOAD = iox2.Slice[ctypes.c_uint64]
 _RETRYABLE_OPEN = ("DoesNotExist", "IsBeingCreated", "HangsInCreation", "IsMarkedForDestruction")
 # Longest single sleep in the listener; bounds the damage of a lost notification.
 _WAIT_SLICE = 0.25
+# How often a client waiting for an answer checks that the selector is still alive.
+_LIVENESS_CHECK = 0.25
 _SHM_DIR = "/dev/shm"
+#: Environment variable naming the directory whose free space is checked before large loans.
+SHM_DIR_ENV = "AMF_SELECTOR_SHM_DIR"
+# Requests larger than this are checked against the free space of shared memory first.
+_SHM_CHECK_BYTES = 1 << 20
 
 
 def _error_name(err: BaseException) -> str:
@@ -60,6 +67,10 @@ class Client:
         Expected largest request payload in bytes (default 64 MiB). It sizes the client's
         shared-memory segment up front; larger requests still work (the segment grows, which
         costs a few milliseconds once).
+    shm_dir : str, optional
+        Directory whose free space is checked before a request larger than 1 MiB is loaned
+        (default ``$AMF_SELECTOR_SHM_DIR`` or ``/dev/shm``): writing a loan the filesystem
+        cannot back would kill this process with SIGBUS, so the client raises instead.
 
     Raises
     ------
@@ -70,6 +81,12 @@ class Client:
 
     Notes
     -----
+    If the selector stops or dies, a pending call raises :class:`SelectorNotRunning` ("went
+    away") within about a quarter of a second, and the next call reconnects transparently,
+    waiting up to ``connect_timeout`` for a selector to serve the instance again (loans held at
+    that moment are released). iceoryx2's state directory is made owner-only (0700) and refused
+    if it belongs to another user.
+
     One client serves one thread at a time (calls are serialised by a lock); create one client
     per process. iceoryx2 state lives in ``/tmp/iceoryx2`` and ``/dev/shm``: client and selector
     must share both. The client sets the iceoryx2 log level to ``Error`` unless ``IOX2_LOG_LEVEL``
@@ -89,8 +106,10 @@ class Client:
         timeout: float = 30.0,
         connect_timeout: float = 5.0,
         max_request_bytes: int = 64 << 20,
+        shm_dir: str | os.PathLike[str] | None = None,
     ) -> None:
         self.instance = validate_instance_name(instance)
+        self.shm_dir = os.fspath(shm_dir) if shm_dir is not None else _default_shm_dir()
         self.timeout = float(timeout)
         self.connect_timeout = float(connect_timeout)
         if max_request_bytes < PAYLOAD_WORD_BYTES:
@@ -101,13 +120,24 @@ class Client:
         self._counter = 0
         self._closed = False
         self._loans: set[RequestLoan] = set()
+        self._stale = False
+        #: How often the client reconnected after the selector went away.
+        self.reconnects = 0
 
         iox2.set_log_level_from_env_or(iox2.LogLevel.Error)
+        _secure_state_dirs(_iceoryx_root())
         self._node = (
             iox2.NodeBuilder.new()
             .signal_handling_mode(iox2.SignalHandlingMode.Disabled)
             .create(iox2.ServiceType.Ipc)
         )
+        self._connect_ports()
+
+    # ------------------------------------------------------------------------------------------
+    # Connection
+
+    def _connect_ports(self) -> None:
+        """Open the services (waiting up to ``connect_timeout``) and create the ports."""
         rank, request_ready, response_ready = self._open_services()
         self._service = rank
         self._client = (
@@ -121,8 +151,31 @@ class Client:
         self._notifier = request_ready.notifier_builder().create()
         self._listener = response_ready.listener_builder().create()
 
-    # ------------------------------------------------------------------------------------------
-    # Connection
+    def _ensure_connected(self) -> None:
+        """Before a request: notice a selector that went away, reconnect after one did."""
+        if not self._stale:
+            if self._service.dynamic_config.number_of_servers > 0:
+                return
+            # Served when this client connected: the selector stopped since.
+            self._stale = True
+            raise SelectorNotRunning(
+                self.instance,
+                0.0,
+                "the selector went away (it stopped or was killed); the next call waits up to "
+                "connect_timeout for a selector to serve the instance again",
+            )
+        # A dead selector's port still counts as a server until someone removes it.
+        self._service.try_cleanup_dead_nodes()
+        for loan in list(self._loans):
+            loan.release()
+        for name in ("_listener", "_notifier", "_client"):
+            port = getattr(self, name, None)
+            if port is not None:
+                port.delete()
+                setattr(self, name, None)
+        self._connect_ports()
+        self._stale = False
+        self.reconnects += 1
 
     def _open_once(self) -> tuple[Any, Any, Any]:
         rank = (
@@ -214,15 +267,16 @@ class Client:
     # Requests
 
     def _loan(self, layout: enc.Layout) -> Any:
+        self._ensure_connected()
         payload_bytes = layout.payload_bytes
-        if payload_bytes > 1 << 20:
-            _check_shm_space(payload_bytes)
+        if payload_bytes > _SHM_CHECK_BYTES:
+            _check_shm_space(payload_bytes, self.shm_dir)
         try:
             return self._client.loan_slice_uninit(layout.n_words)
         except iox2.LoanError as err:
             raise SelectorError(
                 f"cannot loan {payload_bytes} bytes of shared memory ({_error_name(err)}); check "
-                f"free space in {_SHM_DIR} or lower the request size"
+                f"free space in {self.shm_dir} or lower the request size"
             ) from err
 
     def _send(
@@ -247,6 +301,7 @@ class Client:
         try:
             self._notifier.notify()
             deadline = time.monotonic() + self.timeout
+            last_check = time.monotonic()
             while True:
                 response = pending.receive()
                 if response is not None:
@@ -256,14 +311,22 @@ class Client:
                     response = pending.receive()
                     if response is not None:
                         break
+                    self._stale = True
                     raise SelectorNotRunning(
                         self.instance,
                         time.perf_counter() - start,
-                        f"the selector went away while request id {request_id:#x} was pending",
+                        f"the selector went away while request id {request_id:#x} was pending; "
+                        "the next call reconnects once a selector serves the instance again",
                     )
                 remaining = deadline - time.monotonic()
                 if remaining <= 0:
                     raise SelectorTimeout(request_id, self.timeout)
+                if time.monotonic() - last_check >= _LIVENESS_CHECK:
+                    # A killed selector cannot disconnect: remove its stale port so that
+                    # is_connected says so (a no-op while every node of the service lives).
+                    last_check = time.monotonic()
+                    if self._service.try_cleanup_dead_nodes().cleanups > 0:
+                        continue
                 try:
                     self._listener.timed_wait(
                         iox2.Duration.from_secs_f64(min(remaining, _WAIT_SLICE))
@@ -411,8 +474,8 @@ class Client:
         SelectorTimeout
             If no answer came within ``timeout``.
         SelectorNotRunning
-            If the selector went away while the request was pending (create a new client once
-            it runs again).
+            If the selector went away before or while the request was pending; the next call
+            reconnects, waiting up to ``connect_timeout`` for a selector to serve again.
         ProtocolError
             If the answer was malformed.
         """
@@ -923,16 +986,67 @@ class RequestLoan:
         return f"RequestLoan({shapes}, {state})"
 
 
-def _check_shm_space(nbytes: int) -> None:
-    """Fail early (instead of SIGBUS on write) when /dev/shm cannot hold the request."""
+def _default_shm_dir() -> str:
+    return os.environ.get(SHM_DIR_ENV) or _SHM_DIR
+
+
+def _check_shm_space(nbytes: int, shm_dir: str = _SHM_DIR) -> None:
+    """Fail early (instead of SIGBUS on write) when shared memory cannot hold the request."""
     try:
-        stat = os.statvfs(_SHM_DIR)
+        st = os.statvfs(shm_dir)
     except OSError:
         return
-    free = stat.f_bavail * stat.f_frsize
+    free = st.f_bavail * st.f_frsize
     if free < nbytes:
         raise SelectorError(
-            f"{_SHM_DIR} has {free >> 20} MiB free but the request needs {nbytes >> 20} MiB; "
-            "enlarge it (e.g. `docker run --shm-size=2g`, or `mount -o remount,size=2G "
-            f"{_SHM_DIR}`) or send smaller requests"
+            f"{shm_dir} has {free >> 20} MiB free but the request needs "
+            f"{-(-nbytes // (1 << 20))} MiB of shared memory; writing it would kill this process "
+            "with SIGBUS. Enlarge it (e.g. `docker run --shm-size=2g`, or `mount -o "
+            f"remount,size=2G {shm_dir}`) or send smaller requests"
         )
+
+
+def _iceoryx_root() -> str:
+    """iceoryx2's state directory (``/tmp/iceoryx2`` unless an iceoryx2 config says otherwise)."""
+    root = iox2.config.global_config().global_cfg.root_path.to_string()
+    return root.rstrip("/") or "/"
+
+
+def _secure_state_dirs(root: str) -> list[tuple[str, int]]:
+    """Make iceoryx2's state directories owner-only; refuse ones of another user.
+
+    iceoryx2 creates its files owner-only but its directories group-readable (0750) in a
+    world-writable ``/tmp``. This creates ``root`` with mode 0700 when it is missing, refuses a
+    ``root`` (or its ``nodes`` and ``services`` subdirectories) that is not a real directory or
+    belongs to another user, and restricts them to 0700. Returns what it restricted (path,
+    previous mode).
+    """
+    try:
+        os.mkdir(root, 0o700)
+    except FileExistsError:
+        pass
+    except OSError as err:
+        raise SelectorError(f"cannot create iceoryx2's state directory {root}: {err}") from err
+    me = os.geteuid()
+    restricted = []
+    for path in (root, os.path.join(root, "nodes"), os.path.join(root, "services")):
+        try:
+            st = os.lstat(path)
+        except FileNotFoundError:
+            continue
+        if not stat.S_ISDIR(st.st_mode):
+            raise SelectorError(
+                f"{path} is not a directory (a symbolic link or a file): iceoryx2's state must "
+                "live in a real directory owned by this user"
+            )
+        if st.st_uid != me:
+            raise SelectorError(
+                f"{path} belongs to uid {st.st_uid}, not to this user (uid {me}): its owner could "
+                "read, replace or remove the shared-memory state of the selector. Remove it (as "
+                "its owner or root) and start again"
+            )
+        mode = stat.S_IMODE(st.st_mode)
+        if mode & 0o077:
+            os.chmod(path, 0o700)
+            restricted.append((path, mode))
+    return restricted

@@ -2,7 +2,8 @@
 //!
 //! Every key is optional; `amf-selector print-config` prints the defaults as a starting file.
 
-use std::path::{Path, PathBuf};
+use std::io::Read;
+use std::path::{Component, Path, PathBuf};
 
 use amf_bridge::limits::{Limits, ParamDefaults};
 use amf_bridge::transport::Qos;
@@ -57,6 +58,48 @@ impl Default for EngineConfig {
     }
 }
 
+/// Largest accepted configuration file.
+pub const MAX_CONFIG_BYTES: u64 = 1 << 20;
+
+/// Longest accepted `service.cleanup_interval_ms`.
+pub const MAX_CLEANUP_INTERVAL_MS: u64 = 60_000;
+
+/// Reads a configuration file: a regular file (after symbolic links) of at most
+/// [`MAX_CONFIG_BYTES`]; devices, FIFOs and directories are refused before they are opened
+/// (`--config /dev/zero` would otherwise never return).
+fn read_config_file(path: &Path) -> Result<String, ConfigError> {
+    let invalid = |message: String| ConfigError::Invalid {
+        path: path.into(),
+        message,
+    };
+    let meta = std::fs::metadata(path).map_err(|source| ConfigError::Read {
+        path: path.into(),
+        source,
+    })?;
+    if !meta.is_file() {
+        return Err(invalid("not a regular file".into()));
+    }
+    if meta.len() > MAX_CONFIG_BYTES {
+        return Err(invalid(format!(
+            "{} bytes; a configuration file is at most {MAX_CONFIG_BYTES} bytes",
+            meta.len()
+        )));
+    }
+    let mut text = String::new();
+    std::fs::File::open(path)
+        .and_then(|f| f.take(MAX_CONFIG_BYTES + 1).read_to_string(&mut text))
+        .map_err(|source| ConfigError::Read {
+            path: path.into(),
+            source,
+        })?;
+    if text.len() as u64 > MAX_CONFIG_BYTES {
+        return Err(invalid(format!(
+            "more than {MAX_CONFIG_BYTES} bytes; a configuration file is at most that"
+        )));
+    }
+    Ok(text)
+}
+
 /// Why a configuration could not be used.
 #[derive(Debug, thiserror::Error)]
 pub enum ConfigError {
@@ -80,10 +123,7 @@ impl Config {
         let Some(path) = path else {
             return Ok(Self::default());
         };
-        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read {
-            path: path.into(),
-            source,
-        })?;
+        let text = read_config_file(path)?;
         let config: Config = toml::from_str(&text).map_err(|source| ConfigError::Parse {
             path: path.into(),
             source,
@@ -96,6 +136,26 @@ impl Config {
     }
 
     fn check(&self) -> Result<(), String> {
+        amf_bridge::service::validate_instance_name(&self.service.instance)
+            .map_err(|e| format!("service.instance: {e}"))?;
+        let shm = &self.service.shm_dir;
+        if !shm.is_absolute()
+            || shm
+                .components()
+                .any(|c| !matches!(c, Component::RootDir | Component::Normal(_)))
+        {
+            return Err(format!(
+                "service.shm_dir must be an absolute path without `..` components, got {}",
+                shm.display()
+            ));
+        }
+        if self.service.cleanup_interval_ms > MAX_CLEANUP_INTERVAL_MS {
+            return Err(format!(
+                "service.cleanup_interval_ms is {}; the limit is {MAX_CLEANUP_INTERVAL_MS} (dead \
+                 clients keep their slots until the next clean-up)",
+                self.service.cleanup_interval_ms
+            ));
+        }
         let positive = |v: f64| v.is_finite() && v > 0.0;
         if !positive(self.defaults.noise_var) {
             return Err(format!(
@@ -140,6 +200,42 @@ mod tests {
         let text = Config::default().to_toml();
         let back: Config = toml::from_str(&text).unwrap();
         assert_eq!(back, Config::default());
+    }
+
+    #[test]
+    fn unsafe_paths_names_and_intervals_are_refused() {
+        for (text, needle) in [
+            ("[service]\nshm_dir = \"dev/shm\"\n", "absolute"),
+            ("[service]\nshm_dir = \"/dev/shm/../../etc\"\n", "`..`"),
+            ("[service]\ninstance = \"../x\"\n", "service.instance"),
+            (
+                "[service]\ncleanup_interval_ms = 3600000\n",
+                "limit is 60000",
+            ),
+        ] {
+            let config: Config = toml::from_str(text).unwrap();
+            let err = config.check().unwrap_err();
+            assert!(err.contains(needle), "{text}: {err}");
+        }
+        assert!(Config::default().check().is_ok());
+    }
+
+    #[test]
+    fn config_files_must_be_small_regular_files() {
+        let dir = std::env::temp_dir().join(format!("amf-config-test-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let big = dir.join("big.toml");
+        std::fs::write(&big, vec![b'#'; MAX_CONFIG_BYTES as usize + 1]).unwrap();
+        for (path, needle) in [
+            (Path::new("/dev/zero"), "not a regular file"),
+            (dir.as_path(), "not a regular file"),
+            (big.as_path(), "at most"),
+            (Path::new("/nonexistent/amf.toml"), "cannot read"),
+        ] {
+            let err = Config::load(Some(path)).unwrap_err().to_string();
+            assert!(err.contains(needle), "{}: {err}", path.display());
+        }
+        std::fs::remove_dir_all(&dir).unwrap();
     }
 
     #[test]

@@ -117,7 +117,11 @@ pub fn answer_request_guarded(
     payload: &[u8],
     config: &HandlerConfig,
 ) -> Result<Answer, WireError> {
-    catch_unwind(AssertUnwindSafe(|| answer_request(header, payload, config))).unwrap_or_else(|panic| {
+    catch_unwind(AssertUnwindSafe(|| {
+        crate::fault_injection::before_request(header);
+        answer_request(header, payload, config)
+    }))
+    .unwrap_or_else(|panic| {
         let what = panic
             .downcast_ref::<&str>()
             .map(|s| s.to_string())

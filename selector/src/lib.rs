@@ -7,6 +7,7 @@
 
 pub mod config;
 pub mod engine;
+pub mod fault_injection;
 pub mod gp;
 pub mod handler;
 pub mod npz;

@@ -34,6 +34,9 @@ enum Command {
         /// TOML configuration file (see `amf-selector print-config`).
         #[arg(long)]
         config: Option<PathBuf>,
+        /// Test hook (see `fault_injection.rs`): misbehave on purpose, e.g. `panic-on-seed=N`.
+        #[arg(long, hide = true, value_name = "SPEC")]
+        fault_injection: Option<String>,
     },
     /// Rank one request stored in an .npz file and write the answer as JSON.
     ///
@@ -88,8 +91,16 @@ fn handler_config(config: &Config) -> HandlerConfig {
 
 fn run(cli: Cli) -> Result<(), Box<dyn std::error::Error>> {
     match cli.command {
-        Command::Serve { instance, config } => {
+        Command::Serve {
+            instance,
+            config,
+            fault_injection,
+        } => {
             init_logging();
+            if let Some(spec) = fault_injection {
+                let plan: amf_selector::fault_injection::FaultPlan = spec.parse()?;
+                let _ = amf_selector::fault_injection::install(plan);
+            }
             let mut config = Config::load(config.as_deref())?;
             if let Some(instance) = instance {
                 config.service.instance = instance;

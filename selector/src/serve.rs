@@ -8,7 +8,11 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::Duration;
 
-use amf_bridge::transport::{Ipc, SelectorPorts};
+use amf_bridge::error::WireError;
+use amf_bridge::response::error_response;
+use amf_bridge::transport::{secure_state_dirs, Ipc, SelectorPorts};
+use amf_bridge::wire::{ErrorCode, FieldId, RequestHeader, ResponseHeader};
+use iceoryx2::node::CleanupState;
 use iceoryx2::prelude::*;
 use iceoryx2::waitset::WaitSetRunResult;
 
@@ -35,6 +39,10 @@ pub enum ServeError {
     Iceoryx(String),
     #[error(transparent)]
     Create(#[from] amf_bridge::transport::CreateError),
+    #[error(transparent)]
+    StateDir(#[from] amf_bridge::transport::StateDirError),
+    #[error("service.shm_dir {dir} is not a directory")]
+    ShmNotADirectory { dir: String },
 }
 
 /// Free bytes of the filesystem behind `dir`.
@@ -81,7 +89,14 @@ fn termination_flag() -> Result<Arc<AtomicBool>, ServeError> {
 /// Runs the service until SIGINT/SIGTERM.
 pub fn serve(config: &Config) -> Result<(), ServeError> {
     let service = &config.service;
+    if !service.shm_dir.is_dir() {
+        return Err(ServeError::ShmNotADirectory {
+            dir: service.shm_dir.display().to_string(),
+        });
+    }
     check_shm_capacity(&service.shm_dir, config.limits.max_request_bytes)?;
+    // Owner-only state: refuse a /tmp/iceoryx2 of another user before writing into it.
+    log_restricted(secure_state_dirs()?);
     let handler = HandlerConfig {
         limits: config.limits,
         defaults: config.defaults,
@@ -101,9 +116,10 @@ pub fn serve(config: &Config) -> Result<(), ServeError> {
     }
     let terminate = termination_flag()?;
     // A selector that was killed leaves its resources behind; a restart removes them first.
-    let cleanup = node.try_cleanup_dead_nodes();
-    tracing::debug!(?cleanup, "removed resources of dead nodes");
+    log_cleanup(node.try_cleanup_dead_nodes());
     let ports = SelectorPorts::create(&node, &service.instance, &service.qos)?;
+    // iceoryx2 created its subdirectories group-readable; make them owner-only too.
+    log_restricted(secure_state_dirs()?);
 
     let waitset = WaitSetBuilder::new()
         .create::<Ipc>()
@@ -127,12 +143,11 @@ pub fn serve(config: &Config) -> Result<(), ServeError> {
         if id.has_event_from(&requests) {
             // Drain the listener or the WaitSet fires again at once.
             let _ = ports.request_ready.try_wait(|_| {});
-            answered += serve_pending(&ports, &handler);
+            answered += serve_pending(&ports, &handler, &service.shm_dir);
         } else if id.has_event_from(&cleanup_tick) {
-            let state = node.try_cleanup_dead_nodes();
-            tracing::trace!(?state, "dead-node cleanup");
+            log_cleanup(node.try_cleanup_dead_nodes());
             // A notification lost to a crashed client must not strand a request.
-            answered += serve_pending(&ports, &handler);
+            answered += serve_pending(&ports, &handler, &service.shm_dir);
         }
         CallbackProgression::Continue
     };
@@ -160,8 +175,68 @@ pub fn serve(config: &Config) -> Result<(), ServeError> {
     Ok(())
 }
 
+/// Slack for the pages a response touches beyond its bytes (header, partial pages).
+const RESPONSE_SLACK: u64 = 16 << 10;
+
+/// Writing a response into pages that a full `/dev/shm` cannot back would kill the selector
+/// with SIGBUS (shared memory is sparse: pages are allocated on first write). So each response
+/// is checked against the free space first: one that does not fit is replaced by a short error
+/// (`limit_exceeded`, naming `/dev/shm`), and when not even that fits the request is dropped
+/// unanswered, which its client notices at once. Best effort: another process may fill the
+/// filesystem between the check and the write.
+fn fit_in_shm(
+    shm_dir: &Path,
+    request: &RequestHeader,
+    response: ResponseHeader,
+    words: Vec<u64>,
+) -> Option<(ResponseHeader, Vec<u64>)> {
+    let free = free_bytes(shm_dir).unwrap_or(u64::MAX);
+    let bytes = (words.len() * 8 + std::mem::size_of::<ResponseHeader>()) as u64;
+    if free >= bytes + RESPONSE_SLACK {
+        return Some((response, words));
+    }
+    let dir = shm_dir.display();
+    if free >= 4 * RESPONSE_SLACK {
+        tracing::error!(
+            request_id = request.request_id,
+            bytes,
+            free,
+            "the answer does not fit in shared memory; answering with an error"
+        );
+        let error = WireError::new(
+            ErrorCode::LimitExceeded,
+            FieldId::Payload,
+            format!("the answer needs {bytes} bytes of shared memory but {dir} has {free} bytes free: enlarge {dir} or free it"),
+        );
+        return Some((error_response(request.request_id, &error), vec![0]));
+    }
+    tracing::error!(
+        request_id = request.request_id,
+        free,
+        "{dir} is full: dropping the request unanswered rather than dying by SIGBUS"
+    );
+    None
+}
+
+fn log_restricted(dirs: Vec<(std::path::PathBuf, u32)>) {
+    for (dir, mode) in dirs {
+        tracing::info!(dir = %dir.display(), was = format!("{mode:04o}"), "restricted iceoryx2 state directory to owner-only (0700)");
+    }
+}
+
+/// Reports a dead-node clean-up that did something.
+fn log_cleanup(state: CleanupState) {
+    if state.cleanups > 0 || state.failed_cleanups > 0 {
+        tracing::info!(
+            cleaned = state.cleanups,
+            failed = state.failed_cleanups,
+            "removed the resources of dead nodes"
+        );
+    }
+}
+
 /// Answers every request waiting at the server port; returns how many were answered.
-fn serve_pending(ports: &SelectorPorts, handler: &HandlerConfig) -> u64 {
+fn serve_pending(ports: &SelectorPorts, handler: &HandlerConfig, shm_dir: &Path) -> u64 {
     let mut answered = 0;
     loop {
         let active = match ports.server.receive() {
@@ -175,6 +250,11 @@ fn serve_pending(ports: &SelectorPorts, handler: &HandlerConfig) -> u64 {
         let header = *active.user_header();
         let payload: &[u8] = bytemuck::cast_slice(active.payload());
         let (response_header, words) = answer(&header, payload, handler);
+        let Some((response_header, words)) = fit_in_shm(shm_dir, &header, response_header, words)
+        else {
+            // Dropping the request without an answer tells its client at once.
+            continue;
+        };
         let sent = active
             .loan_slice_uninit(words.len())
             .map(|loan| loan.write_from_slice(&words))

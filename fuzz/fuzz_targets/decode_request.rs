@@ -1,0 +1,92 @@
+//! Request validation of every kind (`decode_request`, `decode_pool_request`,
+//! `decode_gp_request`, `decode_ping`) under the default and under tight limits: never panics,
+//! and whatever it accepts satisfies the contract's invariants.
+#![no_main]
+
+use amf_bridge::decode::{decode_gp_request, decode_ping, decode_pool_request, decode_request};
+use amf_bridge::limits::{Limits, ParamDefaults};
+use amf_bridge::wire::RequestHeader;
+use amf_fuzz::{bytes, check_matrix, contiguous, ids_below, split, within};
+use libfuzzer_sys::fuzz_target;
+
+fuzz_target!(|data: &[u8]| {
+    let Some((header, words, len)) = split::<RequestHeader>(data) else {
+        return;
+    };
+    let payload = bytes(&words, len);
+    let defaults = ParamDefaults::default();
+    let tight = Limits {
+        max_request_bytes: 1 << 16,
+        max_rows: 64,
+        max_dim: 16,
+        max_tasks: 8,
+        max_blocks: 16,
+        max_batch: 4,
+    };
+    for limits in [Limits::default(), tight] {
+        let _ = decode_ping(&header, payload, &limits);
+        if let Ok(v) = decode_request(&header, payload, &limits, &defaults) {
+            let t = v.params.n_tasks as usize;
+            assert!(v.params.noise_var > 0.0 && v.params.prior_var > 0.0);
+            assert!(v.params.batch_size >= 1 && v.params.batch_size <= limits.max_batch);
+            assert!(t >= 1 && v.params.n_tasks <= limits.max_tasks);
+            check_matrix(&v.targets, payload);
+            check_matrix(&v.conditioning, payload);
+            check_matrix(&v.candidates, payload);
+            assert!(v.targets.rows >= 1 && v.candidates.rows >= 1);
+            assert!(v.targets.cols >= 1);
+            assert_eq!(v.candidates.cols, v.targets.cols);
+            assert_eq!(v.conditioning.cols, v.targets.cols);
+            assert!(v.targets.rows as u64 <= limits.max_rows);
+            assert!(v.targets.cols as u64 <= limits.max_dim);
+            assert_eq!(v.candidate_block.len(), v.candidates.rows);
+            contiguous(v.candidate_block, v.block_task.len());
+            ids_below(v.block_task, t);
+            within(v.block_task, payload);
+            if let Some(w) = v.target_weights {
+                assert_eq!(w.len(), v.targets.rows);
+                assert!(w.iter().all(|x| x.is_finite() && *x >= 0.0));
+            }
+            if let Some(w) = v.block_weight {
+                assert_eq!(w.len(), v.block_task.len());
+                assert!(w.iter().all(|x| x.is_finite() && *x >= 0.0));
+            }
+            if let Some(tt) = v.target_tasks {
+                assert_eq!(tt.len(), v.targets.rows);
+                ids_below(tt, t);
+            }
+            if let Some(c) = v.task_counts {
+                assert_eq!(c.len(), t);
+            }
+        }
+        if let Ok(v) = decode_pool_request(&header, payload, &limits, &defaults) {
+            let t = v.params.n_tasks as usize;
+            check_matrix(&v.pool_embeddings, payload);
+            assert_eq!(v.pool_embeddings.rows % t, 0);
+            let s = v.pool_embeddings.rows / t;
+            assert_eq!(v.trajectories.pool_traj.len(), s);
+            contiguous(v.trajectories.pool_traj, v.trajectories.traj_task.len());
+            ids_below(v.trajectories.traj_task, t);
+            check_matrix(&v.trajectories.traj_loglik, payload);
+            if let Some(c) = v.conditioning {
+                check_matrix(&c, payload);
+                assert_eq!(c.cols, v.pool_embeddings.cols);
+            }
+            assert!(v.pool.temperature.is_finite() && v.pool.temperature > 0.0);
+        }
+        if let Ok(v) = decode_gp_request(&header, payload, &limits, &defaults) {
+            let t = v.params.n_tasks as usize;
+            check_matrix(&v.pool_states, payload);
+            check_matrix(&v.task_features, payload);
+            assert_eq!(v.task_features.rows, t);
+            assert_eq!(v.trajectories.pool_traj.len(), v.pool_states.rows);
+            contiguous(v.trajectories.pool_traj, v.trajectories.traj_task.len());
+            if let Some(c) = v.conditioning {
+                check_matrix(&c.states, payload);
+                assert_eq!(c.tasks.len(), c.states.rows);
+                ids_below(c.tasks, t);
+            }
+            assert!(v.gp.state_lengthscale > 0.0 && v.gp.task_lengthscale > 0.0);
+        }
+    }
+});

@@ -1,0 +1,157 @@
+//! The seed corpus of the fuzz targets in `fuzz/`: real encoded requests of every kind (and
+//! a few malformed ones close to the boundaries), and real encoded answers (successes of every
+//! shape, with and without the GP sections, and errors), in the targets' input format (header
+//! bytes, then payload bytes). The answers are built from fixed outcomes, not by the engine, so
+//! that a change of the engine's arithmetic leaves the corpus as it is.
+//!
+//! The test checks that `fuzz/corpus/` holds these seeds (`scripts/fuzz.sh` runs it first);
+//! `AMF_WRITE_FUZZ_CORPUS=1 cargo test --release --test fuzz_corpus` (re)writes them.
+
+mod support;
+
+use std::path::Path;
+
+use amf_bridge::error::WireError;
+use amf_bridge::outcome::{Answer, ComputeMode, RankOutcome, RankedTask, TaskDiagnostics, Timings};
+use amf_bridge::response::{encode_answer, error_response};
+use amf_bridge::view::Objective;
+use amf_bridge::wire::{
+    ErrorCode, FieldId, RequestHeader, RequestKind, ResponseHeader, PROTOCOL_VERSION,
+};
+use support::*;
+
+fn request_bytes(header: &RequestHeader, payload: &[u64]) -> Vec<u8> {
+    let mut out = bytemuck::bytes_of(header).to_vec();
+    out.extend_from_slice(bytemuck::cast_slice(payload));
+    out
+}
+
+fn response_bytes(header: &ResponseHeader, payload: &[u64]) -> Vec<u8> {
+    let mut out = bytemuck::bytes_of(header).to_vec();
+    out.extend_from_slice(bytemuck::cast_slice(payload));
+    out
+}
+
+/// (name, header, payload) of every seed request.
+fn requests() -> Vec<(String, RequestHeader, Vec<u64>)> {
+    let mut out = Vec::new();
+    for (i, objective) in Objective::ALL.iter().enumerate() {
+        let (h, p) = request(i as u64, 12 + 4 * i, 3 + i, *objective).encode(i as u64 + 1);
+        out.push((format!("rank-{}", objective.name()), h, p));
+    }
+    let mut bare = request(9, 6, 2, Objective::Amf);
+    bare.conditioning = None;
+    bare.target_tasks = None;
+    bare.block_weight = None;
+    bare.task_counts = None;
+    let (h, p) = bare.encode(20);
+    out.push(("rank-minimal".into(), h, p));
+    let (h, p) = pool_request().encode(21);
+    out.push(("pool".into(), h, p));
+    let (h, p) = gp_request().encode(22);
+    out.push(("gp".into(), h, p));
+    let (mut h, p) = request(3, 8, 2, Objective::Vtl).encode(23);
+    h.kind = RequestKind::Ping.code();
+    out.push(("ping".into(), h, p));
+    // Near misses: one field off each.
+    let (mut h, p) = request(4, 8, 2, Objective::Amf).encode(24);
+    h.protocol_version = PROTOCOL_VERSION + 1;
+    out.push(("bad-version".into(), h, p));
+    let (mut h, p) = request(5, 8, 2, Objective::Amf).encode(25);
+    h.sections[1].offset += 8;
+    out.push(("bad-offset".into(), h, p));
+    let (mut h, p) = request(6, 8, 2, Objective::Amf).encode(26);
+    h.payload_bytes -= 4;
+    out.push(("truncated".into(), h, p));
+    out
+}
+
+/// (name, header, payload) of every seed answer.
+fn answers() -> Vec<(String, ResponseHeader, Vec<u64>)> {
+    let outcome = |tasks: u32, picks: Vec<u32>| RankOutcome {
+        ranking: (0..tasks)
+            .map(|t| RankedTask {
+                task: (t * 7) % tasks,
+                score: 1.0 / (1.0 + t as f64),
+            })
+            .collect(),
+        picks,
+        diagnostics: (0..tasks)
+            .map(|t| TaskDiagnostics {
+                task: t,
+                mean_posterior_variance: 0.5 / (1.0 + t as f64),
+                effective_sample_size: 1.0 + t as f64,
+                n_targets: 3 * t,
+            })
+            .collect(),
+        mode: ComputeMode::Exact,
+        timings: Timings {
+            decode_us: 1.0,
+            compute_us: 2.0,
+            encode_us: 0.5,
+        },
+    };
+    let mut out = Vec::new();
+    for (name, answer) in [
+        ("rank-3", Answer::from(outcome(3, vec![0, 2]))),
+        ("rank-1", Answer::from(outcome(1, vec![0]))),
+        ("rank-40", Answer::from(outcome(40, (0..16).collect()))),
+        (
+            "gp",
+            Answer {
+                outcome: outcome(5, vec![4, 4, 1]),
+                kernel_residual: Some(1e-9),
+                feature_rank: Some(12),
+            },
+        ),
+    ] {
+        let (h, p) = encode_answer(7, &answer);
+        out.push((name.to_string(), h, p));
+    }
+    for (name, code, field) in [
+        ("error-non-finite", ErrorCode::NonFinite, FieldId::Targets),
+        ("error-limit", ErrorCode::LimitExceeded, FieldId::Payload),
+        ("error-internal", ErrorCode::Internal, FieldId::Payload),
+    ] {
+        let error = WireError::new(code, field, format!("{} is wrong here", field.name()));
+        out.push((name.to_string(), error_response(9, &error), vec![0]));
+    }
+    out
+}
+
+fn seeds() -> Vec<(&'static str, String, Vec<u8>)> {
+    let mut out = Vec::new();
+    for (name, header, payload) in requests() {
+        let bytes = request_bytes(&header, &payload);
+        out.push(("decode_request", name.clone(), bytes.clone()));
+        out.push(("section_table", name, bytes));
+    }
+    for (name, header, payload) in answers() {
+        out.push(("decode_response", name, response_bytes(&header, &payload)));
+    }
+    out
+}
+
+#[test]
+fn fuzz_seed_corpus_is_current() {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("../fuzz/corpus");
+    let write = std::env::var("AMF_WRITE_FUZZ_CORPUS").as_deref() == Ok("1");
+    let mut stale = Vec::new();
+    for (target, name, bytes) in seeds() {
+        let path = root.join(target).join(format!("seed-{name}"));
+        if std::fs::read(&path).ok().as_deref() == Some(&bytes[..]) {
+            continue;
+        }
+        if write {
+            std::fs::create_dir_all(path.parent().unwrap()).unwrap();
+            std::fs::write(&path, &bytes).unwrap();
+        } else {
+            stale.push(path.display().to_string());
+        }
+    }
+    assert!(
+        stale.is_empty(),
+        "fuzz seeds missing or out of date (the wire format changed?): {stale:?}; regenerate with \
+         `AMF_WRITE_FUZZ_CORPUS=1 cargo test --release --test fuzz_corpus`"
+    );
+}
