@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # The whole test suite, as CI runs it: set-up, Rust lints, Rust unit and multi-process tests, and
-# pytest (which includes the ruff lint and format checks of all Python code).
+# pytest (which includes the ruff lint and format checks of all Python code), and a bounded fuzz run.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh
@@ -14,5 +14,9 @@ echo "==> cargo test (release)"
 cargo test --release --workspace
 echo "==> pytest"
 AMF_SELECTOR_BIN="$PWD/target/release/amf-selector" .venv/bin/python -m pytest tests/python -q
-# The bounded fuzz run (scripts/fuzz.sh) is not part of CI yet: it has not been verified from a
-# clean clone within CI's time budget. Run it by hand: bash scripts/fuzz.sh 60
+# A bounded fuzz run of the wire decoders (zero crashes to pass); ~7 min from a clean clone, most
+# of it building cargo-fuzz and the instrumented targets. AMF_FUZZ_SECONDS=0 skips it.
+if [[ "${AMF_FUZZ_SECONDS:-20}" != 0 ]]; then
+  echo "==> fuzz (${AMF_FUZZ_SECONDS:-20} s per target)"
+  bash scripts/fuzz.sh "${AMF_FUZZ_SECONDS:-20}"
+fi

@@ -932,7 +932,9 @@ fn check_blocks(candidate_block: &[u32], n_blocks: usize) -> Result<(), WireErro
         return fail(
             ErrorCode::BadShape,
             field,
-            format!("blocks {expected_next}..{n_blocks} have no rows: every block of block_task needs at least one candidate row"),
+            format!(
+                "candidate_block has no rows for blocks {expected_next}..{n_blocks}: every block of block_task needs at least one candidate row"
+            ),
         );
     }
     Ok(())

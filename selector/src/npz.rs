@@ -44,15 +44,39 @@ pub enum NpzError {
         path: String,
         source: std::io::Error,
     },
+    #[error("{path} is not a regular file (a FIFO, device or directory would block or never end); write the request to a file first")]
+    NotRegular { path: String },
+    #[error("{path}: the arrays hold more than {limit} bytes uncompressed (limits.max_request_bytes plus {HEADER_SLACK_BYTES} bytes of npy headers)")]
+    TooLarge { path: String, limit: u64 },
     #[error("{path} is not a valid .npz (zip) archive: {detail}")]
     Zip { path: String, detail: String },
     #[error("array {name:?}: {detail}")]
     Array { name: String, detail: String },
 }
 
+/// Room for the `.npy` headers of the arrays beyond the request's payload bytes.
+pub const HEADER_SLACK_BYTES: u64 = 1 << 20;
+
 /// Reads every array of an `.npz` file, keyed by name (without the `.npy` suffix).
-pub fn read_npz(path: &Path) -> Result<BTreeMap<String, NpyArray>, NpzError> {
+///
+/// Only regular files are read (after symbolic links): opening a FIFO would block until a
+/// writer appears. The uncompressed arrays may hold at most `max_payload_bytes` plus
+/// [`HEADER_SLACK_BYTES`]; the sizes the archive claims are not trusted, the bytes actually
+/// inflated are counted, so neither a lying header nor a deflate bomb can exhaust memory.
+pub fn read_npz(
+    path: &Path,
+    max_payload_bytes: u64,
+) -> Result<BTreeMap<String, NpyArray>, NpzError> {
     let p = path.display().to_string();
+    let meta = std::fs::metadata(path).map_err(|source| NpzError::Open {
+        path: p.clone(),
+        source,
+    })?;
+    if !meta.is_file() {
+        return Err(NpzError::NotRegular { path: p });
+    }
+    let limit = max_payload_bytes.saturating_add(HEADER_SLACK_BYTES);
+    let mut budget = limit;
     let file = std::fs::File::open(path).map_err(|source| NpzError::Open {
         path: p.clone(),
         source,
@@ -72,11 +96,20 @@ pub fn read_npz(path: &Path) -> Result<BTreeMap<String, NpyArray>, NpzError> {
             detail: e.to_string(),
         })?;
         let name = raw_name.trim_end_matches(".npy").to_string();
-        let mut bytes = Vec::with_capacity(entry.size() as usize);
-        entry.read_to_end(&mut bytes).map_err(|e| NpzError::Array {
-            name: name.clone(),
-            detail: e.to_string(),
-        })?;
+        let claimed = entry.size().min(budget);
+        let mut bytes = Vec::with_capacity(usize::try_from(claimed).unwrap_or(0));
+        // Read one byte past the budget, so that reaching it is told from exceeding it.
+        (&mut entry)
+            .take(budget + 1)
+            .read_to_end(&mut bytes)
+            .map_err(|e| NpzError::Array {
+                name: name.clone(),
+                detail: e.to_string(),
+            })?;
+        if bytes.len() as u64 > budget {
+            return Err(NpzError::TooLarge { path: p, limit });
+        }
+        budget -= bytes.len() as u64;
         let array = parse_npy(&bytes).map_err(|detail| NpzError::Array {
             name: name.clone(),
             detail,
@@ -337,5 +370,52 @@ mod tests {
     fn truncated_data_is_an_error() {
         let err = parse_npy(&npy("<f4", false, "(4,)", &[0u8; 8])).unwrap_err();
         assert!(err.contains("need 16"), "{err}");
+    }
+
+    fn scratch(name: &str) -> std::path::PathBuf {
+        let dir = std::env::temp_dir().join(format!("amf-npz-test-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        dir.join(name)
+    }
+
+    /// An archive with one deflated f32 array of `n` zeros (it compresses ~1000:1).
+    fn zeros_npz(path: &Path, n: usize) {
+        use std::io::Write;
+        let file = std::fs::File::create(path).unwrap();
+        let mut zip = zip::ZipWriter::new(file);
+        let options = zip::write::SimpleFileOptions::default()
+            .compression_method(zip::CompressionMethod::Deflated);
+        zip.start_file("targets.npy", options).unwrap();
+        zip.write_all(&npy("<f4", false, &format!("({n},)"), &vec![0u8; 4 * n]))
+            .unwrap();
+        zip.finish().unwrap();
+    }
+
+    #[test]
+    fn inflated_bytes_are_bounded_whatever_the_archive_claims() {
+        let path = scratch("bomb.npz");
+        zeros_npz(&path, 1 << 20);
+        let err = read_npz(&path, 1 << 20).unwrap_err();
+        assert!(matches!(err, NpzError::TooLarge { .. }), "{err}");
+        assert!(err.to_string().contains("max_request_bytes"), "{err}");
+        let arrays = read_npz(&path, 8 << 20).unwrap();
+        assert_eq!(arrays["targets"].shape, vec![1 << 20]);
+        std::fs::remove_file(path).unwrap();
+    }
+
+    #[test]
+    fn a_fifo_is_refused_instead_of_blocking() {
+        let path = scratch("request.fifo");
+        let _ = std::fs::remove_file(&path);
+        nix::unistd::mkfifo(&path, nix::sys::stat::Mode::S_IRWXU).unwrap();
+        // A regression would block in open(2) until a writer appears: fail instead of hanging.
+        let (tx, rx) = std::sync::mpsc::channel();
+        let probe = path.clone();
+        std::thread::spawn(move || tx.send(read_npz(&probe, 1 << 20).map(|_| ())));
+        let result = rx.recv_timeout(std::time::Duration::from_secs(10));
+        let _ = std::fs::remove_file(&path);
+        let err = result.expect("read_npz blocked on a FIFO").unwrap_err();
+        assert!(matches!(err, NpzError::NotRegular { .. }), "{err}");
+        assert!(err.to_string().contains("not a regular file"), "{err}");
     }
 }

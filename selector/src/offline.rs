@@ -284,7 +284,7 @@ fn wire_bytes(field: FieldId, dtype: DType, a: &NpyArray) -> Result<Vec<u8>, Wir
 
 /// Answers the request stored in `input` (any kind).
 pub fn rank_file(input: &Path, config: &HandlerConfig) -> Result<Answer, OfflineError> {
-    let arrays = read_npz(input)?;
+    let arrays = read_npz(input, config.limits.max_request_bytes)?;
     let known = |k: &str| {
         ARRAY_FIELDS.iter().any(|(f, _)| f.name() == k)
             || PARAM_FIELDS.iter().any(|f| f.name() == k)

@@ -642,13 +642,11 @@ fn cases() -> Vec<Case> {
                 })
             },
         ),
-        // The message names block_task rather than candidate_block (reported to the owner of
-        // decode.rs); the code and the field code are right.
         case(
             "trailing blocks without rows",
             BadShape,
             F::CandidateBlock,
-            &["blocks 15..16 have no rows", "block_task"],
+            &["candidate_block has no rows for blocks 15..16", "block_task"],
             || {
                 with_request(|r| {
                     r.block_task.push(4);
