@@ -169,7 +169,10 @@ pub fn wire_layout() -> WireLayout {
             .iter()
             .map(|k| (k.name(), k.code()))
             .collect(),
-        modes: BTreeMap::from([("exact", ComputeMode::Exact.code())]),
+        modes: ComputeMode::ALL
+            .iter()
+            .map(|m| (m.name(), m.code()))
+            .collect(),
         kernels: Kernel::ALL.iter().map(|k| (k.name(), k.code())).collect(),
         services: ServiceNames::template(),
     }

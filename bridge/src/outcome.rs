@@ -28,17 +28,44 @@ pub struct TaskDiagnostics {
 pub enum ComputeMode {
     /// Exact posterior over every target row.
     Exact,
+    /// The work exceeded the selector's exact budget (`engine.exact_budget_gflop`): the
+    /// posterior, the candidates and the greedy steps are exact, the target rows a weighted
+    /// task-stratified sample; the response carries [`SamplingSummary`].
+    Sampled,
 }
 
 impl ComputeMode {
+    pub const ALL: [ComputeMode; 2] = [ComputeMode::Exact, ComputeMode::Sampled];
     pub fn code(self) -> u32 {
         match self {
             ComputeMode::Exact => 0,
+            ComputeMode::Sampled => 1,
         }
     }
     pub fn from_code(code: u32) -> Option<Self> {
-        (code == 0).then_some(ComputeMode::Exact)
+        Self::ALL.into_iter().find(|m| m.code() == code)
     }
+    pub fn name(self) -> &'static str {
+        match self {
+            ComputeMode::Exact => "exact",
+            ComputeMode::Sampled => "sampled",
+        }
+    }
+}
+
+/// How good a sampled ranking is: what was sampled, each score's standard error and how
+/// stable the top pick is.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SamplingSummary {
+    /// Target rows drawn (with repeats), and the request's target rows.
+    pub sampled_targets: u64,
+    pub total_targets: u64,
+    /// Standard error of each ranked task's score, in ranking order (0 for a task whose
+    /// estimate has no sampling error).
+    pub score_stderr: Vec<f64>,
+    /// min over the other ranked tasks of P(score(top) > score(other)) under the normal
+    /// approximation: near 1, the top pick would survive an exact computation.
+    pub top_pick_confidence: f64,
 }
 
 /// Wall-clock time of each phase, in microseconds.
@@ -61,6 +88,9 @@ pub struct RankOutcome {
     pub picks: Vec<u32>,
     pub diagnostics: Vec<TaskDiagnostics>,
     pub mode: ComputeMode,
+    /// Present exactly when `mode` is [`ComputeMode::Sampled`].
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub sampling: Option<SamplingSummary>,
     pub timings: Timings,
 }
 

@@ -1,7 +1,9 @@
 //! Responses: an answer or an error, written by the selector and read by the Rust client.
 
 use crate::error::{fail, WireError};
-use crate::outcome::{Answer, ComputeMode, RankOutcome, RankedTask, TaskDiagnostics, Timings};
+use crate::outcome::{
+    Answer, ComputeMode, RankOutcome, RankedTask, SamplingSummary, TaskDiagnostics, Timings,
+};
 use crate::sections::{SectionTable, SectionWriter};
 use crate::wire::{
     ErrorCode, FieldId, ResponseHeader, MESSAGE_CAPACITY, PROTOCOL_VERSION, RESPONSE_MAGIC,
@@ -89,6 +91,21 @@ fn encode_with(
     );
     let counts: Vec<u32> = outcome.diagnostics.iter().map(|d| d.n_targets).collect();
     writer.push_u32(FieldId::DiagTargetCount, &[t], &counts);
+    if let Some(sampling) = &outcome.sampling {
+        writer.push_f64(FieldId::ScoreStderr, &[n], &sampling.score_stderr);
+        // Counts travel as f64: exact below 2^53, and the section table has no u64 dtype.
+        writer.push_f64(
+            FieldId::SampledTargets,
+            &[],
+            &[sampling.sampled_targets as f64],
+        );
+        writer.push_f64(FieldId::TotalTargets, &[], &[sampling.total_targets as f64]);
+        writer.push_f64(
+            FieldId::TopPickConfidence,
+            &[],
+            &[sampling.top_pick_confidence],
+        );
+    }
     extra(&mut writer);
 
     let mut header = empty_header(request_id);
@@ -174,6 +191,56 @@ pub fn decode_answer(header: &ResponseHeader, payload: &[u8]) -> Result<Answer, 
             .transpose()
     };
     let kernel_residual = scalar_f64(FieldId::KernelResidual)?;
+    let mode = ComputeMode::from_code(header.mode).ok_or_else(|| {
+        WireError::new(
+            ErrorCode::BadParameter,
+            FieldId::Header,
+            format!(
+                "unknown compute mode {} in the response header",
+                header.mode
+            ),
+        )
+    })?;
+    let sampling = match mode {
+        ComputeMode::Exact => None,
+        ComputeMode::Sampled => {
+            let stderr = table.require(FieldId::ScoreStderr)?.f64()?;
+            if stderr.len() != tasks.len() {
+                return fail(
+                    ErrorCode::BadShape,
+                    FieldId::ScoreStderr,
+                    "score_stderr and ranking_task differ in length",
+                );
+            }
+            let count = |field: FieldId| -> Result<u64, WireError> {
+                match scalar_f64(field)? {
+                    Some(v) if v >= 0.0 && v.fract() == 0.0 && v < 2f64.powi(53) => Ok(v as u64),
+                    Some(v) => fail(
+                        ErrorCode::BadShape,
+                        field,
+                        format!("{} must be a count, got {v}", field.name()),
+                    ),
+                    None => fail(
+                        ErrorCode::MissingField,
+                        field,
+                        format!("a sampled response needs {}", field.name()),
+                    ),
+                }
+            };
+            Some(SamplingSummary {
+                sampled_targets: count(FieldId::SampledTargets)?,
+                total_targets: count(FieldId::TotalTargets)?,
+                score_stderr: stderr.to_vec(),
+                top_pick_confidence: scalar_f64(FieldId::TopPickConfidence)?.ok_or_else(|| {
+                    WireError::new(
+                        ErrorCode::MissingField,
+                        FieldId::TopPickConfidence,
+                        "a sampled response needs top_pick_confidence",
+                    )
+                })?,
+            })
+        }
+    };
     let feature_rank = table
         .get(FieldId::FeatureRank)
         .map(|s| match s.u32()? {
@@ -200,7 +267,8 @@ pub fn decode_answer(header: &ResponseHeader, payload: &[u8]) -> Result<Answer, 
                 n_targets: counts[i],
             })
             .collect(),
-        mode: ComputeMode::from_code(header.mode).unwrap_or(ComputeMode::Exact),
+        mode,
+        sampling,
         timings: Timings {
             decode_us: header.decode_seconds * 1e6,
             compute_us: header.compute_seconds * 1e6,
@@ -212,4 +280,74 @@ pub fn decode_answer(header: &ResponseHeader, payload: &[u8]) -> Result<Answer, 
         kernel_residual,
         feature_rank,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn words_as_bytes(words: &[u64]) -> Vec<u8> {
+        words.iter().flat_map(|w| w.to_le_bytes()).collect()
+    }
+
+    fn outcome(mode: ComputeMode, sampling: Option<SamplingSummary>) -> RankOutcome {
+        RankOutcome {
+            ranking: vec![
+                RankedTask {
+                    task: 2,
+                    score: 0.5,
+                },
+                RankedTask {
+                    task: 0,
+                    score: 0.25,
+                },
+            ],
+            picks: vec![2],
+            diagnostics: (0..3)
+                .map(|task| TaskDiagnostics {
+                    task,
+                    mean_posterior_variance: 0.1,
+                    effective_sample_size: f64::NAN,
+                    n_targets: 5,
+                })
+                .collect(),
+            mode,
+            sampling,
+            timings: Timings::default(),
+        }
+    }
+
+    #[test]
+    fn sampled_answers_round_trip_with_their_standard_errors() {
+        let sampling = SamplingSummary {
+            sampled_targets: 271,
+            total_targets: 3000,
+            score_stderr: vec![0.02, 0.0],
+            top_pick_confidence: 0.9,
+        };
+        let sent = outcome(ComputeMode::Sampled, Some(sampling.clone()));
+        let (header, words) = encode_outcome(4, &sent);
+        assert_eq!(header.mode, 1);
+        let got = decode_response(&header, &words_as_bytes(&words)).unwrap();
+        assert_eq!(got.mode, ComputeMode::Sampled);
+        assert_eq!(got.sampling, Some(sampling));
+
+        let (header, words) = encode_outcome(5, &outcome(ComputeMode::Exact, None));
+        let got = decode_response(&header, &words_as_bytes(&words)).unwrap();
+        assert_eq!((got.mode, got.sampling), (ComputeMode::Exact, None));
+    }
+
+    #[test]
+    fn a_sampled_header_without_its_sections_or_an_unknown_mode_is_refused() {
+        let (mut header, words) = encode_outcome(6, &outcome(ComputeMode::Exact, None));
+        header.mode = ComputeMode::Sampled.code();
+        let err = decode_response(&header, &words_as_bytes(&words)).unwrap_err();
+        assert_eq!(
+            (err.code, err.field),
+            (ErrorCode::MissingField, FieldId::ScoreStderr)
+        );
+        header.mode = 7;
+        let err = decode_response(&header, &words_as_bytes(&words)).unwrap_err();
+        assert!(err.message.contains("unknown compute mode 7"), "{err:?}");
+    }
 }

@@ -259,6 +259,11 @@ field_ids! {
     DiagTargetCount = 37, "diag_target_count";
     KernelResidual = 38, "kernel_residual";
     FeatureRank = 39, "feature_rank";
+    // Response arrays of sampled rankings (mode 1).
+    ScoreStderr = 40, "score_stderr";
+    SampledTargets = 41, "sampled_targets";
+    TotalTargets = 42, "total_targets";
+    TopPickConfidence = 43, "top_pick_confidence";
     // Header fields and parameters, named by errors.
     Header = 64, "header";
     Payload = 65, "payload";

@@ -680,6 +680,7 @@ fn outcome() -> RankOutcome {
             })
             .collect(),
         mode: ComputeMode::Exact,
+        sampling: None,
         timings: Timings::default(),
     }
 }

@@ -37,7 +37,7 @@ from .errors import (
     SelectorTimeout,
 )
 from .npz import load_request, save_request
-from .result import Ranking, TaskDiagnostics, load_ranking
+from .result import Ranking, Sampling, TaskDiagnostics, load_ranking
 from .wire import Kernel, Objective
 
 __version__ = "0.1.0"
@@ -48,6 +48,7 @@ __all__ = [
     "Objective",
     "ProtocolError",
     "Ranking",
+    "Sampling",
     "RequestLoan",
     "RequestRejected",
     "SelectorError",

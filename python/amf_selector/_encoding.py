@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 
 from .errors import ProtocolError, RequestRejected
-from .result import Ranking, TaskDiagnostics
+from .result import Ranking, Sampling, TaskDiagnostics
 from .wire import (
     KIND_SECTIONS,
     MAX_NDIM,
@@ -690,9 +690,27 @@ def decode_response(
     if not variance.shape == ess.shape == counts.shape:
         raise ProtocolError("diagnostic sections differ in length")
     try:
-        mode = Mode(header.mode).wire_name
-    except ValueError:
-        mode = f"unknown({header.mode})"
+        mode = Mode(header.mode)
+    except ValueError as err:
+        raise ProtocolError(f"unknown compute mode {header.mode} in the response") from err
+    sampling = None
+    if mode is Mode.SAMPLED:
+        stderr = take(Field.SCORE_STDERR, DType.F64)
+        if stderr.shape != scores.shape:
+            raise ProtocolError(f"{stderr.size} standard errors for {scores.size} scores")
+
+        def required(field: Field) -> float:
+            value = scalar(field, DType.F64)
+            if value is None:
+                raise ProtocolError(f"a sampled response lacks section {field.wire_name}")
+            return float(value)
+
+        sampling = Sampling(
+            sampled_targets=int(required(Field.SAMPLED_TARGETS)),
+            total_targets=int(required(Field.TOTAL_TARGETS)),
+            score_stderr=stderr,
+            top_pick_confidence=required(Field.TOP_PICK_CONFIDENCE),
+        )
     return Ranking(
         tasks=tasks,
         scores=scores,
@@ -700,7 +718,8 @@ def decode_response(
         diagnostics=TaskDiagnostics(
             mean_posterior_variance=variance, effective_sample_size=ess, n_targets=counts
         ),
-        mode=mode,
+        mode=mode.wire_name,
+        sampling=sampling,
         timings={
             "decode": float(header.decode_seconds),
             "compute": float(header.compute_seconds),

@@ -10,7 +10,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["Ranking", "TaskDiagnostics", "load_ranking"]
+__all__ = ["Ranking", "Sampling", "TaskDiagnostics", "load_ranking"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -39,6 +39,54 @@ class TaskDiagnostics:
 
 
 @dataclass(frozen=True, eq=False)
+class Sampling:
+    """How a sampled ranking (``Ranking.mode == "sampled"``) was estimated.
+
+    The selector samples when the exact work exceeds its configured budget
+    (``engine.exact_budget_gflop``): the posterior, the candidate blocks and every greedy step
+    stay exact; only the target rows are replaced by a weighted sample, stratified by task.
+
+    Attributes
+    ----------
+    sampled_targets : int
+        Target rows drawn (with repeats).
+    total_targets : int
+        Target rows of the request.
+    score_stderr : numpy.ndarray of float64, shape (n_ranked,)
+        Standard error of each score in ``Ranking.scores`` (same order); 0 where a task's
+        estimate has no sampling error.
+    top_pick_confidence : float
+        Normal-approximation probability that the best-ranked task's score exceeds every other
+        ranked task's (the minimum over the others); near 1 means an exact computation would
+        very likely rank the same task first.
+    """
+
+    sampled_targets: int
+    total_targets: int
+    score_stderr: np.ndarray
+    top_pick_confidence: float
+
+    def to_dict(self) -> dict[str, Any]:
+        """Return the JSON shape of the offline mode's ``sampling`` object."""
+        return {
+            "sampled_targets": self.sampled_targets,
+            "total_targets": self.total_targets,
+            "score_stderr": [float(v) for v in self.score_stderr],
+            "top_pick_confidence": self.top_pick_confidence,
+        }
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> Sampling:
+        """Build it from the offline mode's ``sampling`` object."""
+        return cls(
+            sampled_targets=int(data["sampled_targets"]),
+            total_targets=int(data["total_targets"]),
+            score_stderr=np.array(data["score_stderr"], dtype=np.float64),
+            top_pick_confidence=float(data["top_pick_confidence"]),
+        )
+
+
+@dataclass(frozen=True, eq=False)
 class Ranking:
     """The selector's answer to a ``rank``, ``pool`` or ``gp`` request.
 
@@ -54,7 +102,8 @@ class Ranking:
     diagnostics : TaskDiagnostics
         Per-task diagnostics.
     mode : str
-        How the scores were computed (``"exact"``).
+        How the scores were computed: ``"exact"``, or ``"sampled"`` when the work exceeded the
+        selector's budget (then ``sampling`` says how good the estimate is).
     timings : dict of str to float
         Seconds: ``decode``, ``compute``, ``encode`` (measured by the selector) and
         ``round_trip`` (send to receipt, measured by the client).
@@ -67,6 +116,8 @@ class Ranking:
     feature_rank : int or None
         GP requests: the number of exact finite kernel features (the factorisation's rank).
         None for other kinds.
+    sampling : Sampling or None
+        Sampled rankings only: sample size, standard errors, top-pick confidence.
     """
 
     tasks: np.ndarray
@@ -78,6 +129,7 @@ class Ranking:
     request_id: int = 0
     kernel_residual: float = math.nan
     feature_rank: int | None = None
+    sampling: Sampling | None = None
 
     @property
     def ranking(self) -> list[tuple[int, float]]:
@@ -138,6 +190,13 @@ class Ranking:
                 + ", ".join(f"{float(e):.3g}" for e in ess[: max_rows or ess.size])
                 + (" ..." if max_rows is not None and ess.size > max_rows else "")
             )
+        if self.sampling is not None:
+            sampling = self.sampling
+            lines.append(
+                f"sampled {sampling.sampled_targets} of {sampling.total_targets} target rows; "
+                f"top-pick confidence {sampling.top_pick_confidence:.3f}; score standard errors "
+                + ", ".join(f"{float(e):.3g}" for e in sampling.score_stderr[: max_rows or None])
+            )
         if self.feature_rank is not None:
             lines.append(
                 f"kernel features: rank {self.feature_rank}, residual {self.kernel_residual:.3g}"
@@ -169,6 +228,8 @@ class Ranking:
         if self.feature_rank is not None:
             extra["kernel_residual"] = _json_float(self.kernel_residual)
             extra["feature_rank"] = self.feature_rank
+        if self.sampling is not None:
+            extra["sampling"] = self.sampling.to_dict()
         return {
             "ranking": [{"task": t, "score": s} for t, s in self.ranking],
             "picks": self.picks.tolist(),
@@ -226,6 +287,7 @@ class Ranking:
             request_id=int(data.get("request_id", 0)),
             kernel_residual=_from_json_float(data.get("kernel_residual")),
             feature_rank=None if data.get("feature_rank") is None else int(data["feature_rank"]),
+            sampling=None if data.get("sampling") is None else Sampling.from_dict(data["sampling"]),
         )
 
 

@@ -254,6 +254,11 @@ class Field(_WireEnum):
     DIAG_TARGET_COUNT = 37
     KERNEL_RESIDUAL = 38
     FEATURE_RANK = 39
+    # Response arrays of sampled rankings (mode 1).
+    SCORE_STDERR = 40
+    SAMPLED_TARGETS = 41
+    TOTAL_TARGETS = 42
+    TOP_PICK_CONFIDENCE = 43
     # Header fields and parameters, named by errors.
     HEADER = 64
     PAYLOAD = 65
@@ -307,6 +312,7 @@ class Mode(_WireEnum):
     """How the selector computed the scores."""
 
     EXACT = 0
+    SAMPLED = 1
 
 
 class SectionSpec(NamedTuple):
@@ -371,10 +377,15 @@ RESPONSE_SECTIONS: tuple[SectionSpec, ...] = (
     SectionSpec(Field.DIAG_TARGET_COUNT, DType.U32, ("T",)),
 )
 
-#: Scalar (0-d) response sections that only GP answers carry.
+#: Response sections that only some answers carry: GP answers the kernel's residual and rank,
+#: sampled answers (mode 1) the standard errors and the sample's size.
 OPTIONAL_RESPONSE_SECTIONS: tuple[SectionSpec, ...] = (
     SectionSpec(Field.KERNEL_RESIDUAL, DType.F64, ()),
     SectionSpec(Field.FEATURE_RANK, DType.U32, ()),
+    SectionSpec(Field.SCORE_STDERR, DType.F64, ("n_ranked",)),
+    SectionSpec(Field.SAMPLED_TARGETS, DType.F64, ()),
+    SectionSpec(Field.TOTAL_TARGETS, DType.F64, ()),
+    SectionSpec(Field.TOP_PICK_CONFIDENCE, DType.F64, ()),
 )
 
 

@@ -278,7 +278,10 @@ struct Run {
 
 fn run(req: &Request, label: &str, threads: usize, tuning: Tuning, repeats: usize) -> Run {
     let view = req.view();
-    let opts = EngineOptions { threads };
+    let opts = EngineOptions {
+        threads,
+        ..EngineOptions::default()
+    };
     let mut seconds = Vec::new();
     let mut cpu = Vec::new();
     let mut best: Option<(Profile, Vec<u32>)> = None;

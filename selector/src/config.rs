@@ -9,6 +9,9 @@ use amf_bridge::limits::{Limits, ParamDefaults};
 use amf_bridge::transport::Qos;
 use serde::{Deserialize, Serialize};
 
+use crate::engine::EngineOptions;
+use crate::handler::HandlerConfig;
+
 /// The whole configuration file.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
 #[serde(default, deny_unknown_fields)]
@@ -50,11 +53,35 @@ impl Default for ServiceConfig {
 pub struct EngineConfig {
     /// Worker threads for the dense linear algebra.
     pub threads: usize,
+    /// Work budget of one ranking in GFLOP (10⁹ floating-point operations; 2 cores do roughly
+    /// 100–250 per second). A per-target objective (`amf`, `vtl` per target) whose exact cost
+    /// B·2·N·R·d exceeds it is computed on a weighted task-stratified sample of the target rows,
+    /// and the response says so (mode `sampled`, standard errors, top-pick confidence).
+    /// Absent: always exact.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub exact_budget_gflop: Option<f64>,
 }
 
 impl Default for EngineConfig {
     fn default() -> Self {
-        Self { threads: 2 }
+        Self {
+            threads: 2,
+            exact_budget_gflop: None,
+        }
+    }
+}
+
+impl Config {
+    /// What the request handler needs of the configuration.
+    pub fn handler(&self) -> HandlerConfig {
+        HandlerConfig {
+            limits: self.limits,
+            defaults: self.defaults,
+            engine: EngineOptions {
+                threads: self.engine.threads,
+                exact_budget_flops: self.engine.exact_budget_gflop.map(|g| g * 1e9),
+            },
+        }
     }
 }
 
@@ -172,6 +199,14 @@ impl Config {
         if self.engine.threads == 0 {
             return Err("engine.threads must be at least 1".into());
         }
+        if let Some(budget) = self.engine.exact_budget_gflop {
+            if !positive(budget) {
+                return Err(format!(
+                    "engine.exact_budget_gflop must be finite and > 0 (leave it out to stay \
+                     exact), got {budget}"
+                ));
+            }
+        }
         if self.service.qos.max_clients == 0 || self.service.qos.max_active_requests_per_client == 0
         {
             return Err(
@@ -211,6 +246,10 @@ mod tests {
             (
                 "[service]\ncleanup_interval_ms = 3600000\n",
                 "limit is 60000",
+            ),
+            (
+                "[engine]\nexact_budget_gflop = -1.0\n",
+                "engine.exact_budget_gflop",
             ),
         ] {
             let config: Config = toml::from_str(text).unwrap();

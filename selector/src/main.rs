@@ -10,8 +10,7 @@ use std::process::ExitCode;
 use clap::{Parser, Subcommand};
 
 use amf_selector::config::Config;
-use amf_selector::handler::HandlerConfig;
-use amf_selector::{engine, offline, serve};
+use amf_selector::{offline, serve};
 
 /// Active Multi-task Fine-tuning task selector.
 #[derive(Debug, Parser)]
@@ -79,16 +78,6 @@ fn init_logging() {
         .init();
 }
 
-fn handler_config(config: &Config) -> HandlerConfig {
-    HandlerConfig {
-        limits: config.limits,
-        defaults: config.defaults,
-        engine: engine::EngineOptions {
-            threads: config.engine.threads,
-        },
-    }
-}
-
 fn run(cli: Cli) -> Result<(), Box<dyn std::error::Error>> {
     match cli.command {
         Command::Serve {
@@ -114,7 +103,7 @@ fn run(cli: Cli) -> Result<(), Box<dyn std::error::Error>> {
             config,
         } => {
             let config = Config::load(config.as_deref())?;
-            let outcome = offline::rank_file(&input, &handler_config(&config))?;
+            let outcome = offline::rank_file(&input, &config.handler())?;
             if output.as_os_str() == "-" {
                 println!("{}", serde_json::to_string_pretty(&outcome)?);
             } else {

@@ -97,13 +97,7 @@ pub fn serve(config: &Config) -> Result<(), ServeError> {
     check_shm_capacity(&service.shm_dir, config.limits.max_request_bytes)?;
     // Owner-only state: refuse a /tmp/iceoryx2 of another user before writing into it.
     log_restricted(secure_state_dirs()?);
-    let handler = HandlerConfig {
-        limits: config.limits,
-        defaults: config.defaults,
-        engine: crate::engine::EngineOptions {
-            threads: config.engine.threads,
-        },
-    };
+    let handler = config.handler();
     let node = NodeBuilder::new()
         .signal_handling_mode(SignalHandlingMode::HandleTerminationRequests)
         .create::<Ipc>()

@@ -474,7 +474,10 @@ impl Path {
     /// buffers small enough that even these small requests use several of each.
     fn forced(space: Space, precision: Precision, threads: usize) -> Self {
         Path {
-            opts: EngineOptions { threads },
+            opts: EngineOptions {
+                threads,
+                ..EngineOptions::default()
+            },
             tuning: Tuning {
                 space: Some(space),
                 precision: Some(precision),
@@ -1227,8 +1230,22 @@ fn thread_count_does_not_change_results() {
         }
         req.target_weights = None;
         req.target_tasks = None;
-        let a = rank(&req.view(), &EngineOptions { threads: 1 }).unwrap();
-        let b = rank(&req.view(), &EngineOptions { threads: 3 }).unwrap();
+        let a = rank(
+            &req.view(),
+            &EngineOptions {
+                threads: 1,
+                ..EngineOptions::default()
+            },
+        )
+        .unwrap();
+        let b = rank(
+            &req.view(),
+            &EngineOptions {
+                threads: 3,
+                ..EngineOptions::default()
+            },
+        )
+        .unwrap();
         assert_eq!(a.picks, b.picks);
         for (x, y) in a.ranking.iter().zip(&b.ranking) {
             assert_eq!(x.task, y.task);
@@ -1345,7 +1362,10 @@ fn paths_agree_on_a_mid_size_request() {
             precision: Some(Precision::F64),
             ..Tuning::default()
         },
-        opts: EngineOptions { threads: 1 },
+        opts: EngineOptions {
+            threads: 1,
+            ..EngineOptions::default()
+        },
         tol: EXACT_TOL,
     };
     for objective in info_objectives() {
@@ -1529,7 +1549,8 @@ fn budget_above_the_cost_is_exact() {
             ..Path::default_path()
         };
         let (out, profile) = rank_profiled(&req.view(), &path.opts, &path.tuning).unwrap();
-        assert!(profile.sampling.is_none());
+        assert!(profile.sampling.is_none() && out.sampling.is_none());
+        assert_eq!(out.mode, amf_bridge::outcome::ComputeMode::Exact);
         assert_eq!((&out.ranking, &out.picks), (&exact.ranking, &exact.picks));
         for (a, b) in out.diagnostics.iter().zip(&exact.diagnostics) {
             assert_eq!(a.mean_posterior_variance, b.mean_posterior_variance);
@@ -1556,6 +1577,15 @@ fn sampled_scores_are_within_their_standard_errors() {
         let (out, profile) =
             rank_profiled(&req.view(), &EngineOptions::default(), &tuning).unwrap();
         let report = profile.sampling.expect("sampled");
+        assert_eq!(out.mode, amf_bridge::outcome::ComputeMode::Sampled);
+        let summary = out.sampling.as_ref().expect("the outcome says it sampled");
+        assert_eq!(summary.sampled_targets, report.sampled_targets as u64);
+        assert_eq!(summary.total_targets, 3000);
+        assert_eq!(summary.top_pick_confidence, report.top_pick_confidence);
+        for (r, se) in out.ranking.iter().zip(&summary.score_stderr) {
+            let est = report.scores.iter().find(|x| x.task == r.task).unwrap();
+            assert_eq!(*se, est.stderr, "task {}: stderr in ranking order", r.task);
+        }
         assert!(
             report.sampled_targets <= 300 + 8,
             "{}",

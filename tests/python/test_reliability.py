@@ -9,7 +9,6 @@ state directory.
 from __future__ import annotations
 
 import os
-import signal
 import stat
 import subprocess
 import sys
@@ -25,44 +24,11 @@ import pytest
 
 import amf_selector
 from amf_selector import client as client_module
-from conftest import selector_binary, unique_instance
+from conftest import Selector, selector_binary, unique_instance
 from helpers import assert_agrees, separated_request
 
 IOX_ROOT = Path("/tmp/iceoryx2")
 SHM = Path("/dev/shm")
-
-
-class Selector:
-    """``amf-selector serve`` with extra arguments (a config, the fault-injection hook)."""
-
-    def __init__(self, instance: str, log_dir: Path, *args: str, config: str | None = None):
-        self.instance = instance
-        command = [str(selector_binary()), "serve", "--instance", instance, *args]
-        if config is not None:
-            path = log_dir / f"{instance}.toml"
-            path.write_text(config)
-            command += ["--config", str(path)]
-        self.stderr_path = log_dir / f"{instance}.stderr.log"
-        self._stderr = open(self.stderr_path, "wb")  # closed in stop()
-        self.proc = subprocess.Popen(
-            command, stdout=subprocess.PIPE, stderr=self._stderr, text=True, bufsize=1
-        )
-        assert self.proc.stdout is not None
-        line = self.proc.stdout.readline()
-        if not line.startswith("ready"):
-            self.stop()
-            pytest.fail(f"selector did not start: {line!r}\n{self.stderr_path.read_text()}")
-
-    def stop(self) -> None:
-        """SIGTERM the selector (SIGKILL after 10 s) and close its log."""
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-            try:
-                self.proc.wait(10)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait()
-        self._stderr.close()
 
 
 @pytest.fixture

@@ -646,7 +646,10 @@ fn cases() -> Vec<Case> {
             "trailing blocks without rows",
             BadShape,
             F::CandidateBlock,
-            &["candidate_block has no rows for blocks 15..16", "block_task"],
+            &[
+                "candidate_block has no rows for blocks 15..16",
+                "block_task",
+            ],
             || {
                 with_request(|r| {
                     r.block_task.push(4);

@@ -1,6 +1,6 @@
 //! The seed corpus of the fuzz targets in `fuzz/`: real encoded requests of every kind (and
 //! a few malformed ones close to the boundaries), and real encoded answers (successes of every
-//! shape, with and without the GP sections, and errors), in the targets' input format (header
+//! shape, with and without the GP and sampling sections, and errors), in the targets' input format (header
 //! bytes, then payload bytes). The answers are built from fixed outcomes, not by the engine, so
 //! that a change of the engine's arithmetic leaves the corpus as it is.
 //!
@@ -12,7 +12,9 @@ mod support;
 use std::path::Path;
 
 use amf_bridge::error::WireError;
-use amf_bridge::outcome::{Answer, ComputeMode, RankOutcome, RankedTask, TaskDiagnostics, Timings};
+use amf_bridge::outcome::{
+    Answer, ComputeMode, RankOutcome, RankedTask, SamplingSummary, TaskDiagnostics, Timings,
+};
 use amf_bridge::response::{encode_answer, error_response};
 use amf_bridge::view::Objective;
 use amf_bridge::wire::{
@@ -85,6 +87,7 @@ fn answers() -> Vec<(String, ResponseHeader, Vec<u64>)> {
             })
             .collect(),
         mode: ComputeMode::Exact,
+        sampling: None,
         timings: Timings {
             decode_us: 1.0,
             compute_us: 2.0,
@@ -103,6 +106,19 @@ fn answers() -> Vec<(String, ResponseHeader, Vec<u64>)> {
                 kernel_residual: Some(1e-9),
                 feature_rank: Some(12),
             },
+        ),
+        (
+            "sampled",
+            Answer::from(RankOutcome {
+                mode: ComputeMode::Sampled,
+                sampling: Some(SamplingSummary {
+                    sampled_targets: 270,
+                    total_targets: 3000,
+                    score_stderr: vec![0.01, 0.02, 0.0, 0.03],
+                    top_pick_confidence: 0.97,
+                }),
+                ..outcome(4, vec![1, 3])
+            }),
         ),
     ] {
         let (h, p) = encode_answer(7, &answer);

@@ -55,7 +55,7 @@ mod variances;
 
 use std::time::Instant;
 
-use amf_bridge::outcome::{ComputeMode, RankOutcome, Timings};
+use amf_bridge::outcome::{ComputeMode, RankOutcome, RankedTask, SamplingSummary, Timings};
 use amf_bridge::view::{MatrixView, Objective, RankRequestView};
 
 pub use error::{EngineError, EngineErrorKind};
@@ -67,16 +67,22 @@ use posterior::Posterior;
 use problem::Problem;
 
 /// How the engine may use the machine.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq)]
 pub struct EngineOptions {
     /// Worker threads for the chunked target passes and the large factorisations (≥ 1; 0 is
     /// read as 1).
     pub threads: usize,
+    /// Floating-point operations beyond which the per-target objectives sample the target
+    /// rows instead of visiting all of them (see `sampling`); `None` is always exact.
+    pub exact_budget_flops: Option<f64>,
 }
 
 impl Default for EngineOptions {
     fn default() -> Self {
-        Self { threads: 2 }
+        Self {
+            threads: 2,
+            exact_budget_flops: None,
+        }
     }
 }
 
@@ -87,7 +93,11 @@ impl Default for EngineOptions {
 /// target norms under `normalize`, all-zero target weights), `Numerical` when a factorisation
 /// fails or a gain is not finite.
 pub fn rank(req: &RankRequestView<'_>, opts: &EngineOptions) -> Result<RankOutcome, EngineError> {
-    rank_profiled(req, opts, &Tuning::default()).map(|(outcome, _)| outcome)
+    let tuning = Tuning {
+        exact_budget_flops: opts.exact_budget_flops,
+        ..Tuning::default()
+    };
+    rank_profiled(req, opts, &tuning).map(|(outcome, _)| outcome)
 }
 
 /// [`rank`] with explicit [`Tuning`], also returning where the time went.
@@ -137,17 +147,43 @@ pub fn rank_profiled(
     );
     profile.total_seconds = started.elapsed().as_secs_f64();
     tracing::debug!(?profile, "ranking profile");
+    let sampling = profile
+        .sampling
+        .as_ref()
+        .map(|report| sampling_summary(report, &selection.ranking));
     let outcome = RankOutcome {
+        mode: if sampling.is_some() {
+            ComputeMode::Sampled
+        } else {
+            ComputeMode::Exact
+        },
+        sampling,
         ranking: selection.ranking,
         picks: selection.picks,
         diagnostics,
-        mode: ComputeMode::Exact,
         timings: Timings {
             compute_us: profile.total_seconds * 1e6,
             ..Timings::default()
         },
     };
     Ok((outcome, profile))
+}
+
+/// What the response says of a sampled ranking: the standard errors in ranking order.
+fn sampling_summary(report: &SamplingReport, ranking: &[RankedTask]) -> SamplingSummary {
+    let stderr_of = |task: u32| {
+        report
+            .scores
+            .iter()
+            .find(|e| e.task == task)
+            .map_or(0.0, |e| e.stderr)
+    };
+    SamplingSummary {
+        sampled_targets: report.sampled_targets as u64,
+        total_targets: report.total_targets as u64,
+        score_stderr: ranking.iter().map(|r| stderr_of(r.task)).collect(),
+        top_pick_confidence: report.top_pick_confidence,
+    }
 }
 
 /// The greedy batch over a weighted sample of `draws` target rows (beyond the exact budget);

@@ -48,9 +48,10 @@ pub struct Tuning {
     pub transform_columns: usize,
     /// When `amf` (or per-target `vtl`) would need more than this many flops for its cross
     /// products (B·2·N·R·d), the target rows are sampled by weight, stratified by task, to fit
-    /// it (see [`super::sampling`]); `None` (the default) is always exact. The result then
-    /// carries [`super::profile::SamplingReport`] in its profile; the wire response does not
-    /// say so yet, so the service must not set this.
+    /// it (see [`super::sampling`]); `None` (the default) is always exact. The outcome then
+    /// has mode `Sampled` and a `SamplingSummary`; the profile has the full
+    /// [`super::profile::SamplingReport`]. The service sets it from `engine.exact_budget_gflop`
+    /// through [`super::EngineOptions`].
     pub exact_budget_flops: Option<f64>,
 }
 

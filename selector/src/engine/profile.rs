@@ -78,8 +78,8 @@ pub struct Profile {
     pub total_seconds: f64,
 }
 
-/// What a sampled ranking needs to report beside the ranking (see [`super::sampling`]); the
-/// wire response has no place for it yet.
+/// What a sampled ranking reports beside the ranking (see [`super::sampling`]); the response
+/// carries its summary (`amf_bridge::outcome::SamplingSummary`).
 #[derive(Debug, Clone, Default, PartialEq, serde::Serialize)]
 pub struct SamplingReport {
     /// The budget, and what the exact computation would have cost (B·2·N·R·d).
