@@ -37,6 +37,7 @@ from .errors import (
     SelectorTimeout,
 )
 from .npz import load_request, save_request
+from .process import default_selector_binary, selector_process
 from .result import Ranking, Sampling, TaskDiagnostics, load_ranking
 from .wire import Kernel, Objective
 
@@ -48,6 +49,8 @@ __all__ = [
     "Objective",
     "ProtocolError",
     "Ranking",
+    "default_selector_binary",
+    "selector_process",
     "Sampling",
     "RequestLoan",
     "RequestRejected",

@@ -41,11 +41,7 @@ import argparse
 import json
 import os
 import queue
-import shutil
-import signal
-import subprocess
 import sys
-import threading
 import time
 import uuid
 from collections.abc import Callable, Iterator, Sequence
@@ -55,6 +51,8 @@ from pathlib import Path
 from typing import Any, Protocol
 
 import numpy as np
+
+from ..process import default_selector_binary, selector_process
 
 __all__ = [
     "STRATEGIES",
@@ -831,96 +829,6 @@ def blas_threads(n: int) -> Iterator[bool]:
     finally:
         for (set_threads, _), old in zip(handles, previous, strict=True):
             set_threads(old)
-
-
-def default_selector_binary() -> Path:
-    """``$AMF_SELECTOR_BIN``, else the repository's ``target/release/amf-selector``, else PATH."""
-    env = os.environ.get("AMF_SELECTOR_BIN")
-    if env:
-        return Path(env)
-    built = REPO / "target" / "release" / "amf-selector"
-    if built.is_file():
-        return built
-    found = shutil.which("amf-selector")
-    return Path(found) if found else built
-
-
-@contextmanager
-def selector_process(binary: Path, instance: str, ready_timeout: float = 30.0) -> Iterator[str]:
-    """Run ``amf-selector serve --instance NAME`` for the duration of the block.
-
-    Parameters
-    ----------
-    binary : pathlib.Path
-        The selector executable.
-    instance : str
-        Instance name to serve.
-    ready_timeout : float, optional
-        Seconds to wait for its ``ready`` line.
-
-    Yields
-    ------
-    str
-        The instance name.
-
-    Raises
-    ------
-    FileNotFoundError
-        If ``binary`` is not an executable file.
-    RuntimeError
-        If the selector exits or stays silent before it is ready.
-    """
-    if not (binary.is_file() and os.access(binary, os.X_OK)):
-        raise FileNotFoundError(
-            f"selector binary {binary} not found: build it with `cargo build --release` in "
-            f"{REPO}, or pass --selector-bin / set AMF_SELECTOR_BIN, or --instance of a running one"
-        )
-    proc = subprocess.Popen(
-        [str(binary), "serve", "--instance", instance],
-        stdin=subprocess.DEVNULL,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-        bufsize=1,
-    )
-    ready = threading.Event()
-    stderr_tail: list[str] = []
-
-    def read_stdout() -> None:
-        assert proc.stdout is not None
-        for line in proc.stdout:
-            if line.startswith("ready"):
-                ready.set()
-
-    def read_stderr() -> None:
-        assert proc.stderr is not None
-        for line in proc.stderr:
-            stderr_tail.append(line.rstrip("\n"))
-            del stderr_tail[:-20]
-
-    readers = [threading.Thread(target=f, daemon=True) for f in (read_stdout, read_stderr)]
-    for reader in readers:
-        reader.start()
-    try:
-        deadline = time.monotonic() + ready_timeout
-        while not ready.wait(0.05):
-            if proc.poll() is not None or time.monotonic() > deadline:
-                tail = "\n".join(stderr_tail)
-                raise RuntimeError(
-                    f"selector {binary} (instance {instance}) did not become ready "
-                    f"(exit status {proc.poll()}):\n{tail}"
-                )
-        yield instance
-    finally:
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGTERM)
-            try:
-                proc.wait(10)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
-        for reader in readers:
-            reader.join(timeout=2)
 
 
 def _client_rank_gp(instance: str) -> tuple[Any, RankGP]:

@@ -34,13 +34,8 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import os
-import signal
-import subprocess
 import sys
-import threading
 import time
-import uuid
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field, replace
@@ -66,6 +61,7 @@ from ..jax.policy import (
     mixture_sample,
     mlp_features,
 )
+from ..process import selector_process
 from .mjx_env import ACTION_DIM, ReachConfig, ReachEnv, Rollouts
 
 __all__ = [
@@ -563,76 +559,6 @@ def run_strategy(
         alpha_final=[float(a) for a in alpha],
         seconds=time.perf_counter() - start,
     )
-
-
-# ----------------------------------------------------------------------------------------------
-# The selector process
-
-
-def default_selector_binary() -> Path:
-    """``$AMF_SELECTOR_BIN`` or the repository's ``target/release/amf-selector``."""
-    env = os.environ.get("AMF_SELECTOR_BIN")
-    if env:
-        return Path(env)
-    return Path(__file__).resolve().parents[3] / "target" / "release" / "amf-selector"
-
-
-@contextmanager
-def selector_process(
-    binary: Path | None = None, instance: str | None = None, ready_timeout: float = 30.0
-) -> Iterator[str]:
-    """Start ``amf-selector serve --instance NAME``, yield NAME, stop it with SIGTERM."""
-    binary = binary or default_selector_binary()
-    if not (binary.is_file() and os.access(binary, os.X_OK)):
-        raise FileNotFoundError(
-            f"selector binary {binary} is missing: run `cargo build --release` or set "
-            "AMF_SELECTOR_BIN (or pass --instance NAME of a running selector)"
-        )
-    instance = instance or f"mjx-{os.getpid()}-{uuid.uuid4().hex[:6]}"
-    proc = subprocess.Popen(
-        [str(binary), "serve", "--instance", instance],
-        stdin=subprocess.DEVNULL,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
-    ready = threading.Event()
-    stderr_lines: list[str] = []
-
-    def read_stdout() -> None:
-        assert proc.stdout is not None
-        for line in proc.stdout:
-            if line.startswith("ready"):
-                ready.set()
-
-    def read_stderr() -> None:
-        assert proc.stderr is not None
-        for line in proc.stderr:
-            stderr_lines.append(line.rstrip())
-            del stderr_lines[:-50]
-
-    threads = [threading.Thread(target=f, daemon=True) for f in (read_stdout, read_stderr)]
-    for thread in threads:
-        thread.start()
-    try:
-        deadline = time.monotonic() + ready_timeout
-        while not ready.wait(0.05):
-            if proc.poll() is not None or time.monotonic() > deadline:
-                raise RuntimeError(
-                    f"selector {binary} did not become ready (exit {proc.poll()}):\n"
-                    + "\n".join(stderr_lines)
-                )
-        yield instance
-    finally:
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGTERM)
-            try:
-                proc.wait(10)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
-        for thread in threads:
-            thread.join(timeout=2)
 
 
 # ----------------------------------------------------------------------------------------------

@@ -1,0 +1,150 @@
+"""Run a selector as a child process: for demos, notebooks and scripts that own their selector.
+
+A long-running fine-tuning job normally talks to a selector started on its own
+(``amf-selector serve --instance NAME``); :func:`selector_process` is for the cases where the
+script should start one, use it and stop it.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import signal
+import subprocess
+import tempfile
+import threading
+import time
+import uuid
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+
+__all__ = ["default_selector_binary", "selector_process"]
+
+#: The repository root when the package is used from a checkout (``pip install -e ./python``).
+_REPO = Path(__file__).resolve().parents[2]
+#: Lines of the selector's log kept for the error of a failed start.
+_LOG_TAIL = 50
+
+
+def default_selector_binary() -> Path:
+    """Return ``$AMF_SELECTOR_BIN``, else the checkout's ``target/release/amf-selector``, else PATH.
+
+    Returns
+    -------
+    pathlib.Path
+        The path found (the checkout's path when none exists, so errors can name it).
+    """
+    env = os.environ.get("AMF_SELECTOR_BIN")
+    if env:
+        return Path(env)
+    built = _REPO / "target" / "release" / "amf-selector"
+    if built.is_file():
+        return built
+    found = shutil.which("amf-selector")
+    return Path(found) if found else built
+
+
+@contextmanager
+def selector_process(
+    binary: Path | None = None,
+    instance: str | None = None,
+    *,
+    config: str | None = None,
+    ready_timeout: float = 30.0,
+) -> Iterator[str]:
+    """Run ``amf-selector serve`` for the duration of the block.
+
+    Parameters
+    ----------
+    binary : pathlib.Path, optional
+        The selector executable (default: :func:`default_selector_binary`).
+    instance : str, optional
+        Instance name to serve (default: a fresh ``amf-<pid>-<random>``).
+    config : str, optional
+        TOML configuration text (see ``amf-selector print-config``), written to a temporary
+        file for the selector's ``--config``.
+    ready_timeout : float, optional
+        Seconds to wait for its ``ready`` line.
+
+    Yields
+    ------
+    str
+        The instance name, for :class:`amf_selector.Client`.
+
+    Raises
+    ------
+    FileNotFoundError
+        If ``binary`` is not an executable file.
+    RuntimeError
+        If the selector exits or stays silent before it is ready (with the tail of its log).
+
+    Examples
+    --------
+    >>> with selector_process() as name, amf_selector.Client(name) as client:  # doctest: +SKIP
+    ...     ranking = client.rank(targets=..., candidates=..., candidate_block=..., block_task=...)
+    """
+    binary = binary or default_selector_binary()
+    if not (binary.is_file() and os.access(binary, os.X_OK)):
+        raise FileNotFoundError(
+            f"selector binary {binary} is missing: build it with `cargo build --release` in "
+            f"{_REPO}, or set AMF_SELECTOR_BIN (or pass the --instance of a running selector)"
+        )
+    instance = instance or f"amf-{os.getpid()}-{uuid.uuid4().hex[:6]}"
+    with tempfile.TemporaryDirectory(prefix="amf-selector-") as scratch:
+        command = [str(binary), "serve", "--instance", instance]
+        if config is not None:
+            path = Path(scratch) / "selector.toml"
+            path.write_text(config, encoding="utf-8")
+            command += ["--config", str(path)]
+        yield from _serve(command, instance, ready_timeout)
+
+
+def _serve(command: list[str], instance: str, ready_timeout: float) -> Iterator[str]:
+    """Start ``command``, wait for ``ready``, yield, then SIGTERM (SIGKILL after 10 s)."""
+    proc = subprocess.Popen(
+        command,
+        stdin=subprocess.DEVNULL,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        bufsize=1,
+    )
+    ready = threading.Event()
+    log_tail: list[str] = []
+
+    def read_stdout() -> None:
+        assert proc.stdout is not None
+        for line in proc.stdout:
+            if line.startswith("ready"):
+                ready.set()
+
+    def read_stderr() -> None:
+        # Always drained: a selector blocked on a full stderr pipe would stop answering.
+        assert proc.stderr is not None
+        for line in proc.stderr:
+            log_tail.append(line.rstrip("\n"))
+            del log_tail[:-_LOG_TAIL]
+
+    readers = [threading.Thread(target=f, daemon=True) for f in (read_stdout, read_stderr)]
+    for reader in readers:
+        reader.start()
+    try:
+        deadline = time.monotonic() + ready_timeout
+        while not ready.wait(0.05):
+            if proc.poll() is not None or time.monotonic() > deadline:
+                raise RuntimeError(
+                    f"selector {command[0]} (instance {instance}) did not become ready "
+                    f"(exit status {proc.poll()}):\n" + "\n".join(log_tail)
+                )
+        yield instance
+    finally:
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGTERM)
+            try:
+                proc.wait(10)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+        for reader in readers:
+            reader.join(timeout=2)
