@@ -14,8 +14,10 @@ use iceoryx2::prelude::PortFactory as _;
 
 use crate::error::WireError;
 use crate::outcome::RankOutcome;
-use crate::request::RankRequest;
-use crate::response::decode_response;
+use crate::request::{
+    encode_session_append, encode_session_close, RankRequest, SessionOpenRequest,
+};
+use crate::response::{decode_response, decode_session_info, SessionInfo};
 use crate::transport::{secure_state_dirs, ClientPorts, Ipc, OpenError, StateDirError};
 use crate::wire::{RequestHeader, ResponseHeader};
 
@@ -160,18 +162,68 @@ impl Client {
     pub fn rank(&mut self, request: &RankRequest) -> Result<RankOutcome, ClientError> {
         let id = self.take_request_id();
         let (header, payload) = request.encode(id);
-        let raw = self.send_raw(&header, &payload)?;
+        self.rank_raw(&header, &payload)
+    }
+
+    /// Opens a session (see `RequestKind::SessionOpen`); its id is in the answer. The session
+    /// belongs to this client's port: it ends when the client is dropped, and it does not
+    /// survive a reconnection to a restarted selector.
+    pub fn open_session(
+        &mut self,
+        request: &SessionOpenRequest,
+    ) -> Result<SessionInfo, ClientError> {
+        let id = self.take_request_id();
+        let (header, payload) = request.encode(id);
+        self.session_call(&header, &payload)
+    }
+
+    /// Appends `rows` (`f32[m, d]`) to session `session_id`.
+    pub fn append_session(
+        &mut self,
+        session_id: u64,
+        rows: &crate::request::OwnedMatrix,
+    ) -> Result<SessionInfo, ClientError> {
+        let id = self.take_request_id();
+        let (header, payload) = encode_session_append(id, session_id, rows);
+        self.session_call(&header, &payload)
+    }
+
+    /// Ranks `request` (whose `conditioning` is not sent) against session `session_id`.
+    pub fn rank_session(
+        &mut self,
+        session_id: u64,
+        request: &RankRequest,
+    ) -> Result<RankOutcome, ClientError> {
+        let id = self.take_request_id();
+        let (header, payload) = request.encode_session_rank(id, session_id);
+        self.rank_raw(&header, &payload)
+    }
+
+    /// Closes session `session_id`.
+    pub fn close_session(&mut self, session_id: u64) -> Result<SessionInfo, ClientError> {
+        let id = self.take_request_id();
+        let (header, payload) = encode_session_close(id, session_id);
+        self.session_call(&header, &payload)
+    }
+
+    fn session_call(
+        &mut self,
+        header: &RequestHeader,
+        payload: &[u64],
+    ) -> Result<SessionInfo, ClientError> {
+        let raw = self.send_raw(header, payload)?;
         let bytes: &[u8] = bytemuck::cast_slice(&raw.payload);
-        decode_response(&raw.header, bytes).map_err(|e| match e.code {
-            crate::wire::ErrorCode::BadMagic
-            | crate::wire::ErrorCode::BadSection
-            | crate::wire::ErrorCode::BadShape
-                if raw.header.status == 0 =>
-            {
-                ClientError::Protocol(e)
-            }
-            _ => ClientError::Rejected(e),
-        })
+        decode_session_info(&raw.header, bytes).map_err(|e| classify(&raw, e))
+    }
+
+    fn rank_raw(
+        &mut self,
+        header: &RequestHeader,
+        payload: &[u64],
+    ) -> Result<RankOutcome, ClientError> {
+        let raw = self.send_raw(header, payload)?;
+        let bytes: &[u8] = bytemuck::cast_slice(&raw.payload);
+        decode_response(&raw.header, bytes).map_err(|e| classify(&raw, e))
     }
 
     /// A fresh request id.
@@ -308,6 +360,20 @@ impl Client {
                 .timed_wait(|_| {}, slice)
                 .map_err(|e| ClientError::Wait(format!("{e:?}")))?;
         }
+    }
+}
+
+/// A decoding error is the selector's rejection when the status says so, else a malformed answer.
+fn classify(raw: &RawResponse, e: WireError) -> ClientError {
+    match e.code {
+        crate::wire::ErrorCode::BadMagic
+        | crate::wire::ErrorCode::BadSection
+        | crate::wire::ErrorCode::BadShape
+            if raw.header.status == 0 =>
+        {
+            ClientError::Protocol(e)
+        }
+        _ => ClientError::Rejected(e),
     }
 }
 

@@ -55,13 +55,36 @@ pub const GP_FIELDS: &[FieldId] = &[
     FieldId::ConditioningTasks,
 ];
 
+/// The arrays of a `session_open` request: the first conditioning rows, and optionally the
+/// targets that fix κ (their mean squared norm), which the session does not keep.
+pub const SESSION_OPEN_FIELDS: &[FieldId] = &[FieldId::Conditioning, FieldId::Targets];
+
+/// The arrays of a `session_append` request.
+pub const SESSION_APPEND_FIELDS: &[FieldId] = &[FieldId::Conditioning];
+
+/// The arrays of a `session_rank` request: those of `rank` but `conditioning`, which is the
+/// session's.
+pub const SESSION_RANK_FIELDS: &[FieldId] = &[
+    FieldId::Targets,
+    FieldId::TargetWeights,
+    FieldId::TargetTasks,
+    FieldId::Candidates,
+    FieldId::CandidateBlock,
+    FieldId::BlockTask,
+    FieldId::BlockWeight,
+    FieldId::TaskCounts,
+];
+
 /// The arrays a request of `kind` may carry (none for `ping`, which carries anything).
 pub fn fields_of(kind: RequestKind) -> &'static [FieldId] {
     match kind {
         RequestKind::Rank => RANK_FIELDS,
         RequestKind::Pool => POOL_FIELDS,
         RequestKind::Gp => GP_FIELDS,
-        RequestKind::Ping => &[],
+        RequestKind::SessionOpen => SESSION_OPEN_FIELDS,
+        RequestKind::SessionAppend => SESSION_APPEND_FIELDS,
+        RequestKind::SessionRank => SESSION_RANK_FIELDS,
+        RequestKind::Ping | RequestKind::SessionClose => &[],
     }
 }
 
@@ -96,8 +119,197 @@ pub fn decode_request<'a>(
 ) -> Result<RankRequestView<'a>, WireError> {
     let table = open_request(header, payload, limits, RequestKind::Rank)?;
     let params = check_params(header, limits, defaults)?;
+    rank_body(&table, params, limits, None)
+}
 
-    let targets = matrix(table.require(FieldId::Targets)?, None, limits)?;
+/// Checks a `session_rank` request completely (its rank body must have the session's `dim`)
+/// and returns typed views into `payload`, with an empty `conditioning`. The header's
+/// `noise_var`, `prior_var` and `normalize` are read as for `rank`; the selector then holds
+/// them against the session's (see `amf_selector::session`).
+pub fn decode_session_rank<'a>(
+    header: &'a RequestHeader,
+    payload: &'a [u8],
+    limits: &Limits,
+    defaults: &ParamDefaults,
+    dim: usize,
+) -> Result<RankRequestView<'a>, WireError> {
+    let table = open_request(header, payload, limits, RequestKind::SessionRank)?;
+    let params = check_params(header, limits, defaults)?;
+    rank_body(&table, params, limits, Some(dim))
+}
+
+/// Where a session's kernel normaliser κ comes from (fixed at open).
+#[derive(Debug, Clone, Copy)]
+pub enum KappaSource<'a> {
+    /// `normalize` 0 and no `kappa`: κ = 1.
+    One,
+    /// The header's `kappa` (finite, > 0).
+    Explicit(f64),
+    /// The mean squared norm of these rows (the `targets` given at open; finite, d columns).
+    Targets(MatrixView<'a, f32>),
+}
+
+/// A validated `session_open` request, borrowed from its payload.
+#[derive(Debug, Clone, Copy)]
+pub struct SessionOpenView<'a> {
+    /// The first conditioning rows (possibly zero rows); their columns fix d (≥ 1).
+    pub conditioning: MatrixView<'a, f32>,
+    /// ρ² (> 0; the header's 0 selects the configured default).
+    pub noise_var: f64,
+    /// σ_p² (> 0; the header's 0 selects the configured default).
+    pub prior_var: f64,
+    pub kappa: KappaSource<'a>,
+}
+
+/// Checks a `session_open` request: `conditioning` `[n_D, d]` with d ≥ 1 (n_D may be 0),
+/// finite; `noise_var`, `prior_var`; and exactly one way to fix κ: `kappa` > 0 (then no
+/// `targets`), or `targets` (with `normalize` 1), or `normalize` 0 (κ = 1).
+pub fn decode_session_open<'a>(
+    header: &'a RequestHeader,
+    payload: &'a [u8],
+    limits: &Limits,
+    defaults: &ParamDefaults,
+) -> Result<SessionOpenView<'a>, WireError> {
+    let table = open_request(header, payload, limits, RequestKind::SessionOpen)?;
+    let noise_var = positive(header.noise_var, defaults.noise_var, FieldId::NoiseVar)?;
+    let prior_var = positive(header.prior_var, defaults.prior_var, FieldId::PriorVar)?;
+    let conditioning = matrix_named(
+        table.require_with(
+            FieldId::Conditioning,
+            "a session is opened with its conditioning rows f32[n_D, d] (n_D may be 0: the shape [0, d] fixes d)",
+        )?,
+        None,
+        limits,
+    )?;
+    check_finite(FieldId::Conditioning, conditioning.data)?;
+    let dim = conditioning.cols;
+    let targets = table
+        .get(FieldId::Targets)
+        .map(|s| matrix_named(s, Some((dim, "conditioning")), limits))
+        .transpose()?;
+    let normalize = match header.normalize {
+        0 => false,
+        1 => true,
+        other => {
+            return fail(
+                ErrorCode::BadParameter,
+                FieldId::Normalize,
+                format!("normalize must be 0 or 1, got {other}"),
+            )
+        }
+    };
+    let kappa = match (header.kappa, targets) {
+        (k, Some(_)) if k != 0.0 => {
+            return fail(
+                ErrorCode::BadParameter,
+                FieldId::Kappa,
+                "give kappa or targets at session_open, not both: each fixes the session's kernel normaliser",
+            )
+        }
+        (k, None) if k != 0.0 => {
+            if !(k.is_finite() && k > 0.0) {
+                return fail(
+                    ErrorCode::BadParameter,
+                    FieldId::Kappa,
+                    format!("kappa must be finite and > 0 (0: not given), got {k}"),
+                );
+            }
+            KappaSource::Explicit(k)
+        }
+        (_, Some(t)) => {
+            if !normalize {
+                return fail(
+                    ErrorCode::BadParameter,
+                    FieldId::Normalize,
+                    "targets at session_open fix κ as their mean squared norm, which needs normalize = 1; with normalize = 0 κ is 1 and targets must be absent",
+                );
+            }
+            if t.rows == 0 {
+                return fail(
+                    ErrorCode::BadShape,
+                    FieldId::Targets,
+                    "targets at session_open must have at least one row (κ is their mean squared norm)",
+                );
+            }
+            check_finite(FieldId::Targets, t.data)?;
+            KappaSource::Targets(t)
+        }
+        (_, None) if !normalize => KappaSource::One,
+        (_, None) => {
+            return fail(
+                ErrorCode::MissingField,
+                FieldId::Targets,
+                "a session fixes the kernel normaliser κ at open: pass targets (κ = their mean squared norm), kappa > 0, or normalize = 0 (κ = 1)",
+            )
+        }
+    };
+    Ok(SessionOpenView {
+        conditioning,
+        noise_var,
+        prior_var,
+        kappa,
+    })
+}
+
+/// Checks a `session_append` request: `conditioning` `[m, dim]` (m may be 0), finite.
+pub fn decode_session_append<'a>(
+    header: &'a RequestHeader,
+    payload: &'a [u8],
+    limits: &Limits,
+    dim: usize,
+) -> Result<MatrixView<'a, f32>, WireError> {
+    let table = open_request(header, payload, limits, RequestKind::SessionAppend)?;
+    let section = table.require_with(
+        FieldId::Conditioning,
+        "session_append carries the new conditioning rows f32[m, d]",
+    )?;
+    let rows = session_matrix(section, dim, limits)?;
+    check_finite(FieldId::Conditioning, rows.data)?;
+    Ok(rows)
+}
+
+/// Checks a `session_close` request: the envelope and an empty section table.
+pub fn decode_session_close(
+    header: &RequestHeader,
+    payload: &[u8],
+    limits: &Limits,
+) -> Result<(), WireError> {
+    open_request(header, payload, limits, RequestKind::SessionClose).map(|_| ())
+}
+
+/// A 2-D f32 section with the session's `dim` columns.
+fn session_matrix<'a>(
+    s: &Section<'a>,
+    dim: usize,
+    limits: &Limits,
+) -> Result<MatrixView<'a, f32>, WireError> {
+    if let [_, cols] = *s.shape {
+        if cols != dim as u64 {
+            return fail(
+                ErrorCode::BadShape,
+                s.field,
+                format!(
+                    "{} has d = {cols} columns but the session was opened with d = {dim}",
+                    s.field.name()
+                ),
+            );
+        }
+    }
+    matrix_named(s, Some((dim, "the session's rows")), limits)
+}
+
+/// The body of a `rank` (or, without conditioning and with the session's `dim`, of a
+/// `session_rank`) request.
+fn rank_body<'a>(
+    table: &SectionTable<'a>,
+    params: RankParams,
+    limits: &Limits,
+    session_dim: Option<usize>,
+) -> Result<RankRequestView<'a>, WireError> {
+    let targets = match session_dim {
+        None => matrix(table.require(FieldId::Targets)?, None, limits)?,
+        Some(d) => session_matrix(table.require(FieldId::Targets)?, d, limits)?,
+    };
     let dim = targets.cols;
     if targets.rows == 0 {
         return fail(
@@ -631,7 +843,8 @@ fn positive(value: f64, default: f64, field: FieldId) -> Result<f64, WireError> 
     }
 }
 
-fn check_envelope(header: &RequestHeader, limits: &Limits) -> Result<(), WireError> {
+/// Checks magic, protocol version, kind and payload size of any request.
+pub fn check_envelope(header: &RequestHeader, limits: &Limits) -> Result<(), WireError> {
     if header.magic != REQUEST_MAGIC {
         return fail(
             ErrorCode::BadMagic,
@@ -654,8 +867,13 @@ fn check_envelope(header: &RequestHeader, limits: &Limits) -> Result<(), WireErr
             ErrorCode::Unsupported,
             FieldId::Kind,
             format!(
-                "request kind {} is not supported (rank 1, ping 2, pool 3, gp 4)",
-                header.kind
+                "request kind {} is not supported ({})",
+                header.kind,
+                RequestKind::ALL
+                    .iter()
+                    .map(|k| format!("{} {}", k.name(), k.code()))
+                    .collect::<Vec<_>>()
+                    .join(", ")
             ),
         );
     }

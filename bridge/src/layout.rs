@@ -111,6 +111,8 @@ fn request_header() -> StructLayout {
             field!(RequestHeader, state_lengthscale, "f64", 1),
             field!(RequestHeader, task_lengthscale, "f64", 1),
             field!(RequestHeader, payload_bytes, "u64", 1),
+            field!(RequestHeader, session_id, "u64", 1),
+            field!(RequestHeader, kappa, "f64", 1),
             field!(RequestHeader, sections, "SectionEntry", MAX_SECTIONS),
         ],
     }
@@ -133,6 +135,7 @@ fn response_header() -> StructLayout {
             field!(ResponseHeader, compute_seconds, "f64", 1),
             field!(ResponseHeader, encode_seconds, "f64", 1),
             field!(ResponseHeader, payload_bytes, "u64", 1),
+            field!(ResponseHeader, session_id, "u64", 1),
             field!(ResponseHeader, message, "u8", MESSAGE_CAPACITY),
             field!(ResponseHeader, sections, "SectionEntry", MAX_SECTIONS),
         ],

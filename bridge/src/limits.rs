@@ -51,3 +51,32 @@ impl Default for ParamDefaults {
         }
     }
 }
+
+/// Bounds on the stateful sessions of one selector (config table `[sessions]`).
+///
+/// A session holds its posterior between requests: in weight space a d×d f64 factor
+/// (8·d² bytes), in function space the scaled rows and their kernel factor (8·(n·d + n²)
+/// bytes). Every byte counts against `max_bytes`, checked before each open and append.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct SessionLimits {
+    /// Sessions open at once, over all clients (0 disables sessions).
+    pub max_sessions: u32,
+    /// Conditioning rows one session may hold (opened plus appended).
+    pub max_rows: u64,
+    /// Bytes all sessions' posteriors may hold together.
+    pub max_bytes: u64,
+    /// A session unused for this many seconds is dropped.
+    pub idle_expiry_s: f64,
+}
+
+impl Default for SessionLimits {
+    fn default() -> Self {
+        Self {
+            max_sessions: 64,
+            max_rows: 1 << 20,
+            max_bytes: 4 << 30,
+            idle_expiry_s: 3600.0,
+        }
+    }
+}

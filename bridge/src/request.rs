@@ -110,11 +110,28 @@ impl RankRequest {
 
     /// Header and payload words, sections in the canonical order.
     pub fn encode(&self, request_id: u64) -> (RequestHeader, Vec<u64>) {
+        self.encode_kind(request_id, true)
+    }
+
+    /// A `session_rank` of this request against session `session_id`: the same arrays but
+    /// `conditioning` (the session's rows take its place).
+    pub fn encode_session_rank(
+        &self,
+        request_id: u64,
+        session_id: u64,
+    ) -> (RequestHeader, Vec<u64>) {
+        let (mut header, payload) = self.encode_kind(request_id, false);
+        header.kind = RequestKind::SessionRank.code();
+        header.session_id = session_id;
+        (header, payload)
+    }
+
+    fn encode_kind(&self, request_id: u64, with_conditioning: bool) -> (RequestHeader, Vec<u64>) {
         let mut w = SectionWriter::new();
         let matrix = |w: &mut SectionWriter, field, m: &OwnedMatrix| {
             w.push_f32(field, &[m.rows, m.cols], &m.data)
         };
-        if let Some(c) = &self.conditioning {
+        if let Some(c) = self.conditioning.as_ref().filter(|_| with_conditioning) {
             matrix(&mut w, FieldId::Conditioning, c);
         }
         matrix(&mut w, FieldId::Targets, &self.targets);
@@ -303,4 +320,81 @@ impl GpRequest {
         header.task_lengthscale = self.gp.task_lengthscale.unwrap_or(0.0);
         finish(header, w)
     }
+}
+
+/// How a session fixes its kernel normaliser κ at open.
+#[derive(Debug, Clone, PartialEq)]
+pub enum SessionKappa {
+    /// κ = 1 (`normalize` 0).
+    One,
+    /// An explicit κ > 0.
+    Value(f64),
+    /// κ = the mean squared norm of these rows (sent at open, not kept).
+    Targets(OwnedMatrix),
+}
+
+/// A `session_open` request with owned arrays.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SessionOpenRequest {
+    /// `f32[n_D, d]`: the first rows (zero rows allowed: the shape still fixes d).
+    pub conditioning: OwnedMatrix,
+    pub kappa: SessionKappa,
+    pub noise_var: Option<f64>,
+    pub prior_var: Option<f64>,
+}
+
+fn session_header(request_id: u64, kind: RequestKind, session_id: u64) -> RequestHeader {
+    let mut h: RequestHeader = bytemuck::Zeroable::zeroed();
+    h.magic = REQUEST_MAGIC;
+    h.protocol_version = PROTOCOL_VERSION;
+    h.request_id = request_id;
+    h.kind = kind.code();
+    h.session_id = session_id;
+    h
+}
+
+impl SessionOpenRequest {
+    /// Header and payload words.
+    pub fn encode(&self, request_id: u64) -> (RequestHeader, Vec<u64>) {
+        let mut w = SectionWriter::new();
+        let c = &self.conditioning;
+        w.push_f32(FieldId::Conditioning, &[c.rows, c.cols], &c.data);
+        let mut header = session_header(request_id, RequestKind::SessionOpen, 0);
+        header.noise_var = self.noise_var.unwrap_or(0.0);
+        header.prior_var = self.prior_var.unwrap_or(0.0);
+        match &self.kappa {
+            SessionKappa::One => header.normalize = 0,
+            SessionKappa::Value(k) => {
+                header.normalize = 1;
+                header.kappa = *k;
+            }
+            SessionKappa::Targets(t) => {
+                header.normalize = 1;
+                w.push_f32(FieldId::Targets, &[t.rows, t.cols], &t.data);
+            }
+        }
+        finish(header, w)
+    }
+}
+
+/// A `session_append` of `rows` (`f32[m, d]`) to session `session_id`.
+pub fn encode_session_append(
+    request_id: u64,
+    session_id: u64,
+    rows: &OwnedMatrix,
+) -> (RequestHeader, Vec<u64>) {
+    let mut w = SectionWriter::new();
+    w.push_f32(FieldId::Conditioning, &[rows.rows, rows.cols], &rows.data);
+    finish(
+        session_header(request_id, RequestKind::SessionAppend, session_id),
+        w,
+    )
+}
+
+/// A `session_close` of session `session_id`.
+pub fn encode_session_close(request_id: u64, session_id: u64) -> (RequestHeader, Vec<u64>) {
+    finish(
+        session_header(request_id, RequestKind::SessionClose, session_id),
+        SectionWriter::new(),
+    )
 }

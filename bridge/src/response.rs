@@ -103,6 +103,82 @@ fn encode_with(
     (header, payload)
 }
 
+/// What the answers to `session_open`, `session_append` and `session_close` say about the
+/// session: its id, its fixed κ, the rows it holds and the bytes its posterior takes (after
+/// `session_close`: the values it had when it was closed).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SessionInfo {
+    pub session_id: u64,
+    pub kappa: f64,
+    pub rows: u64,
+    pub bytes: u64,
+}
+
+/// The header and payload words of a successful session answer (no ranking).
+pub fn encode_session_info(request_id: u64, info: &SessionInfo) -> (ResponseHeader, Vec<u64>) {
+    let mut writer = SectionWriter::new();
+    writer.push_f64(FieldId::SessionKappa, &[], &[info.kappa]);
+    // f64 holds every count below 2^53 exactly; the wire has no u64 dtype.
+    writer.push_f64(FieldId::SessionRows, &[], &[info.rows as f64]);
+    writer.push_f64(FieldId::SessionBytes, &[], &[info.bytes as f64]);
+    let mut header = empty_header(request_id);
+    header.session_id = info.session_id;
+    header.payload_bytes = writer.payload_bytes();
+    let (payload, sections, n_sections) = writer.finish();
+    header.sections = sections;
+    header.n_sections = n_sections;
+    (header, payload)
+}
+
+/// Reads the answer to a session request without a ranking: `Ok(info)`, or the selector's
+/// error as `Err`.
+pub fn decode_session_info(
+    header: &ResponseHeader,
+    payload: &[u8],
+) -> Result<SessionInfo, WireError> {
+    check_answer_status(header)?;
+    let table = SectionTable::parse(
+        &header.sections,
+        header.n_sections,
+        payload,
+        header.payload_bytes,
+        is_response_field,
+    )?;
+    let scalar = |field: FieldId| -> Result<f64, WireError> {
+        match table.require(field)?.f64()? {
+            [v] => Ok(*v),
+            _ => fail(
+                ErrorCode::BadShape,
+                field,
+                format!("{} must be a scalar", field.name()),
+            ),
+        }
+    };
+    Ok(SessionInfo {
+        session_id: header.session_id,
+        kappa: scalar(FieldId::SessionKappa)?,
+        rows: scalar(FieldId::SessionRows)? as u64,
+        bytes: scalar(FieldId::SessionBytes)? as u64,
+    })
+}
+
+/// Magic and status of a response: the selector's error as `Err`.
+fn check_answer_status(header: &ResponseHeader) -> Result<(), WireError> {
+    if header.magic != RESPONSE_MAGIC {
+        return fail(
+            ErrorCode::BadMagic,
+            FieldId::Header,
+            "response magic is wrong: not an amf-selector response",
+        );
+    }
+    if header.status != 0 {
+        let code = ErrorCode::from_code(header.status).unwrap_or(ErrorCode::Internal);
+        let field = FieldId::from_code(header.error_field).unwrap_or(FieldId::Header);
+        return Err(WireError::new(code, field, message_of(header)));
+    }
+    Ok(())
+}
+
 /// The message of a response header (up to the first NUL).
 pub fn message_of(header: &ResponseHeader) -> String {
     let end = header
@@ -121,18 +197,7 @@ pub fn decode_response(header: &ResponseHeader, payload: &[u8]) -> Result<RankOu
 /// Reads a response with the sections only some kinds carry: `Ok(answer)`, or the selector's
 /// error as `Err`.
 pub fn decode_answer(header: &ResponseHeader, payload: &[u8]) -> Result<Answer, WireError> {
-    if header.magic != RESPONSE_MAGIC {
-        return fail(
-            ErrorCode::BadMagic,
-            FieldId::Header,
-            "response magic is wrong: not an amf-selector response",
-        );
-    }
-    if header.status != 0 {
-        let code = ErrorCode::from_code(header.status).unwrap_or(ErrorCode::Internal);
-        let field = FieldId::from_code(header.error_field).unwrap_or(FieldId::Header);
-        return Err(WireError::new(code, field, message_of(header)));
-    }
+    check_answer_status(header)?;
     let table = SectionTable::parse(
         &header.sections,
         header.n_sections,

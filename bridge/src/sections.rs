@@ -308,4 +308,15 @@ impl<'a> SectionTable<'a> {
             )
         })
     }
+
+    /// The section of `field`, or a `missing_field` error that says what it should hold.
+    pub fn require_with(&self, field: FieldId, what: &str) -> Result<&Section<'a>, WireError> {
+        self.get(field).ok_or_else(|| {
+            WireError::new(
+                ErrorCode::MissingField,
+                field,
+                format!("{} is required: {what}", field.name()),
+            )
+        })
+    }
 }

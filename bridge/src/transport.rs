@@ -79,6 +79,9 @@ pub enum CreateError {
 /// The ports the selector holds.
 pub struct SelectorPorts {
     pub names: ServiceNames,
+    /// The request-response service: its dynamic config lists the connected clients, whose
+    /// sessions end when they are gone.
+    pub service: RankService,
     pub server: RankServer,
     pub request_ready: Listener<Ipc>,
     pub response_ready: Notifier<Ipc>,
@@ -151,6 +154,7 @@ impl SelectorPorts {
             .map_err(|e| event_err(&names.response_ready)(&e))?;
         Ok(Self {
             names,
+            service: rank,
             server,
             request_ready,
             response_ready,

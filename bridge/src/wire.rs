@@ -18,7 +18,7 @@ pub const REQUEST_MAGIC: u32 = u32::from_le_bytes(*b"AMFq");
 /// `b"AMFr"` read as a little-endian u32: the first field of every response header.
 pub const RESPONSE_MAGIC: u32 = u32::from_le_bytes(*b"AMFr");
 /// Bumped on every incompatible change of anything in this file.
-pub const PROTOCOL_VERSION: u32 = 1;
+pub const PROTOCOL_VERSION: u32 = 2;
 /// Capacity of a header's section table.
 pub const MAX_SECTIONS: usize = 16;
 /// Every section starts at a multiple of this many bytes from the payload start.
@@ -91,6 +91,12 @@ pub struct RequestHeader {
     pub task_lengthscale: f64,
     /// Bytes of the payload the client filled (at most the loaned slice's bytes).
     pub payload_bytes: u64,
+    /// The session a `session_append`, `session_rank` or `session_close` is about (the id the
+    /// answer to `session_open` carried); 0 for every other kind.
+    pub session_id: u64,
+    /// `session_open`: an explicit kernel normaliser κ > 0 (0: none; κ then comes from the
+    /// `targets` given at open, or is 1 with `normalize` 0). Ignored by every other kind.
+    pub kappa: f64,
     pub sections: [SectionEntry; MAX_SECTIONS],
 }
 
@@ -121,6 +127,9 @@ pub struct ResponseHeader {
     pub encode_seconds: f64,
     /// Bytes of the payload the selector filled.
     pub payload_bytes: u64,
+    /// The session the request was about: the new id in the answer to `session_open`, the
+    /// request's id for the other session kinds, 0 otherwise.
+    pub session_id: u64,
     /// UTF-8 error message, NUL padded.
     pub message: [u8; MESSAGE_CAPACITY],
     pub sections: [SectionEntry; MAX_SECTIONS],
@@ -175,14 +184,31 @@ pub enum RequestKind {
     /// The GP request of DESIGN.md §3: raw pool states and task features with an explicit
     /// product kernel (AMF-GP).
     Gp,
+    /// Opens a stateful session: `conditioning` rows (possibly `[0, d]`, which fixes d),
+    /// `noise_var`, `prior_var` and the kernel normaliser κ, fixed for the session's life
+    /// (`kappa`, or the mean squared norm of `targets`, or 1 with `normalize` 0). The answer
+    /// carries the new `session_id`.
+    SessionOpen,
+    /// Appends `conditioning` rows to session `session_id` (an incremental update of its
+    /// posterior).
+    SessionAppend,
+    /// A `rank` body without `conditioning`, ranked against session `session_id`'s posterior
+    /// (which it does not change).
+    SessionRank,
+    /// Closes session `session_id` and frees its memory.
+    SessionClose,
 }
 
 impl RequestKind {
-    pub const ALL: [RequestKind; 4] = [
+    pub const ALL: [RequestKind; 8] = [
         RequestKind::Rank,
         RequestKind::Ping,
         RequestKind::Pool,
         RequestKind::Gp,
+        RequestKind::SessionOpen,
+        RequestKind::SessionAppend,
+        RequestKind::SessionRank,
+        RequestKind::SessionClose,
     ];
     pub fn code(self) -> u32 {
         match self {
@@ -190,6 +216,10 @@ impl RequestKind {
             RequestKind::Ping => 2,
             RequestKind::Pool => 3,
             RequestKind::Gp => 4,
+            RequestKind::SessionOpen => 5,
+            RequestKind::SessionAppend => 6,
+            RequestKind::SessionRank => 7,
+            RequestKind::SessionClose => 8,
         }
     }
     pub fn from_code(code: u32) -> Option<Self> {
@@ -201,7 +231,21 @@ impl RequestKind {
             RequestKind::Ping => "ping",
             RequestKind::Pool => "pool",
             RequestKind::Gp => "gp",
+            RequestKind::SessionOpen => "session_open",
+            RequestKind::SessionAppend => "session_append",
+            RequestKind::SessionRank => "session_rank",
+            RequestKind::SessionClose => "session_close",
         }
+    }
+    /// Whether this kind is about a stateful session.
+    pub fn is_session(self) -> bool {
+        matches!(
+            self,
+            RequestKind::SessionOpen
+                | RequestKind::SessionAppend
+                | RequestKind::SessionRank
+                | RequestKind::SessionClose
+        )
     }
     pub fn from_name(name: &str) -> Option<Self> {
         Self::ALL.into_iter().find(|k| k.name() == name)
@@ -259,6 +303,11 @@ field_ids! {
     DiagTargetCount = 37, "diag_target_count";
     KernelResidual = 38, "kernel_residual";
     FeatureRank = 39, "feature_rank";
+    // 40..=43 are reserved for the sampled mode's response fields.
+    // Response scalars of the session kinds.
+    SessionKappa = 44, "session_kappa";
+    SessionRows = 45, "session_rows";
+    SessionBytes = 46, "session_bytes";
     // Header fields and parameters, named by errors.
     Header = 64, "header";
     Payload = 65, "payload";
@@ -275,6 +324,8 @@ field_ids! {
     KernelParam = 76, "kernel";
     StateLengthscale = 77, "state_lengthscale";
     TaskLengthscale = 78, "task_lengthscale";
+    SessionId = 79, "session_id";
+    Kappa = 80, "kappa";
 }
 
 macro_rules! error_codes {
@@ -312,6 +363,8 @@ error_codes! {
     Unsupported = 13, "unsupported", "the request kind or option is not supported by this selector";
     Numerical = 14, "numerical", "the posterior could not be computed stably";
     Internal = 15, "internal", "the selector failed internally; the request was not answered with a result";
+    UnknownSession = 16, "unknown_session", "the session is not open on this selector: closed, expired, dropped with its client, or lost when the selector restarted";
+    NotSessionOwner = 17, "not_session_owner", "the session belongs to another client";
 }
 
 // iceoryx2 initialises user headers with `Default` when it loans a sample.

@@ -5,7 +5,7 @@
 use std::io::Read;
 use std::path::{Component, Path, PathBuf};
 
-use amf_bridge::limits::{Limits, ParamDefaults};
+use amf_bridge::limits::{Limits, ParamDefaults, SessionLimits};
 use amf_bridge::transport::Qos;
 use serde::{Deserialize, Serialize};
 
@@ -17,6 +17,8 @@ pub struct Config {
     pub limits: Limits,
     pub defaults: ParamDefaults,
     pub engine: EngineConfig,
+    /// Bounds on the stateful sessions (`session_open` … `session_close`).
+    pub sessions: SessionLimits,
 }
 
 /// How the service runs.
@@ -167,6 +169,19 @@ impl Config {
             return Err(format!(
                 "defaults.prior_var must be finite and > 0, got {}",
                 self.defaults.prior_var
+            ));
+        }
+        let idle = self.sessions.idle_expiry_s;
+        if !(idle.is_finite() && idle > 0.0) {
+            return Err(format!(
+                "sessions.idle_expiry_s must be finite and > 0 seconds, got {idle}"
+            ));
+        }
+        if self.sessions.max_rows > u64::from(u32::MAX) {
+            return Err(format!(
+                "sessions.max_rows is {}; the largest accepted value is {}",
+                self.sessions.max_rows,
+                u32::MAX
             ));
         }
         if self.engine.threads == 0 {

@@ -15,6 +15,7 @@ use amf_bridge::response::{empty_success, encode_answer, error_response};
 use amf_bridge::wire::{ErrorCode, FieldId, RequestHeader, RequestKind, ResponseHeader};
 
 use crate::engine::{self, EngineError, EngineErrorKind, EngineOptions};
+use crate::session::SessionStore;
 use crate::{gp, pool};
 
 /// What the handler needs to know about the selector's configuration.
@@ -74,6 +75,20 @@ pub fn answer_request(
             let max_rank = usize::try_from(limits.max_dim).unwrap_or(usize::MAX);
             let answer = gp::rank_gp(&view, &config.engine, max_rank);
             (answer, decoded - started, decoded)
+        }
+        RequestKind::SessionOpen
+        | RequestKind::SessionAppend
+        | RequestKind::SessionRank
+        | RequestKind::SessionClose => {
+            amf_bridge::decode::check_envelope(header, limits)?;
+            return Err(WireError::new(
+                ErrorCode::Unsupported,
+                FieldId::Kind,
+                format!(
+                    "{} needs the long-lived service (`amf-selector serve`): sessions live in its memory",
+                    kind.name()
+                ),
+            ));
         }
         RequestKind::Rank | RequestKind::Ping => {
             let view = decode_request(header, payload, limits, defaults)?;
@@ -160,4 +175,118 @@ pub fn answer(
             (error_response(header.request_id, &error), vec![0])
         }
     }
+}
+
+/// The full response to one request of the service, where sessions live: session kinds go to
+/// `sessions` on behalf of `origin` (the requesting client port's id), every other kind to
+/// [`answer`].
+pub fn answer_in_service(
+    header: &RequestHeader,
+    payload: &[u8],
+    config: &HandlerConfig,
+    sessions: &mut SessionStore,
+    origin: u128,
+) -> (ResponseHeader, Vec<u64>) {
+    if !request_kind(header).is_some_and(RequestKind::is_session) {
+        return answer(header, payload, config);
+    }
+    let outcome = catch_unwind(AssertUnwindSafe(|| {
+        crate::fault_injection::before_request(header);
+        answer_session(header, payload, config, sessions, origin)
+    }))
+    .unwrap_or_else(|panic| {
+        let what = panic
+            .downcast_ref::<&str>()
+            .map(|s| s.to_string())
+            .or_else(|| panic.downcast_ref::<String>().cloned())
+            .unwrap_or_else(|| "unknown panic".into());
+        tracing::error!(request_id = header.request_id, panic = %what, "session handler panicked; answering with an internal error");
+        Err(WireError::new(
+            ErrorCode::Internal,
+            FieldId::Payload,
+            format!("internal error in a session request (the selector keeps serving; the session is unchanged): {what}"),
+        ))
+    });
+    match outcome {
+        Ok((mut response, words)) => {
+            if response.session_id == 0 {
+                response.session_id = header.session_id;
+            }
+            (response, words)
+        }
+        Err(error) => {
+            tracing::warn!(request_id = header.request_id, session_id = header.session_id, code = error.code.name(), field = error.field.name(), message = %error.message, "session request rejected");
+            let mut response = error_response(header.request_id, &error);
+            response.session_id = header.session_id;
+            (response, vec![0])
+        }
+    }
+}
+
+fn answer_session(
+    header: &RequestHeader,
+    payload: &[u8],
+    config: &HandlerConfig,
+    sessions: &mut SessionStore,
+    origin: u128,
+) -> Result<(ResponseHeader, Vec<u64>), WireError> {
+    use amf_bridge::decode::{
+        check_envelope, decode_session_append, decode_session_close, decode_session_open,
+        decode_session_rank,
+    };
+    use amf_bridge::response::encode_session_info;
+    let started = Instant::now();
+    let (limits, defaults) = (&config.limits, &config.defaults);
+    check_envelope(header, limits)?;
+    let id = header.session_id;
+    let info = match request_kind(header) {
+        Some(RequestKind::SessionOpen) => {
+            let view = decode_session_open(header, payload, limits, defaults)?;
+            sessions.open(origin, &view, &config.engine)?
+        }
+        Some(RequestKind::SessionAppend) => {
+            let dim = sessions.lookup(id, origin)?.posterior.dim();
+            let rows = decode_session_append(header, payload, limits, dim)?;
+            sessions.append(id, origin, rows, &config.engine)?
+        }
+        Some(RequestKind::SessionClose) => {
+            decode_session_close(header, payload, limits)?;
+            sessions.close(id, origin)?
+        }
+        Some(RequestKind::SessionRank) => {
+            let session = &sessions.lookup(id, origin)?.posterior;
+            for (field, sent, fixed) in [
+                (FieldId::NoiseVar, header.noise_var, session.noise_var()),
+                (FieldId::PriorVar, header.prior_var, session.prior_var()),
+            ] {
+                if sent != 0.0 && sent != fixed {
+                    return Err(WireError::new(
+                        ErrorCode::BadParameter,
+                        field,
+                        format!(
+                            "the session fixed {} = {fixed} at open; a session rank sends 0 (or that value), got {sent}",
+                            field.name()
+                        ),
+                    ));
+                }
+            }
+            let mut view = decode_session_rank(header, payload, limits, defaults, session.dim())?;
+            view.params.noise_var = session.noise_var();
+            view.params.prior_var = session.prior_var();
+            let decoded = Instant::now();
+            let mut outcome = engine::rank_in_session(&view, session, &config.engine)
+                .map_err(|e| engine_error(e, RequestKind::Rank))?;
+            outcome.timings.decode_us = (decoded - started).as_secs_f64() * 1e6;
+            let encode_started = Instant::now();
+            let (mut response, words) =
+                amf_bridge::response::encode_outcome(header.request_id, &outcome);
+            response.encode_seconds = encode_started.elapsed().as_secs_f64();
+            response.session_id = id;
+            return Ok((response, words));
+        }
+        _ => unreachable!("answer_in_service sends only session kinds here"),
+    };
+    let (mut response, words) = encode_session_info(header.request_id, &info);
+    response.compute_seconds = started.elapsed().as_secs_f64();
+    Ok((response, words))
 }

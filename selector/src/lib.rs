@@ -14,3 +14,4 @@ pub mod npz;
 pub mod offline;
 pub mod pool;
 pub mod serve;
+pub mod session;

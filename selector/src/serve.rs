@@ -17,7 +17,8 @@ use iceoryx2::prelude::*;
 use iceoryx2::waitset::WaitSetRunResult;
 
 use crate::config::Config;
-use crate::handler::{answer, HandlerConfig};
+use crate::handler::{answer_in_service, HandlerConfig};
+use crate::session::SessionStore;
 
 /// Why the service could not start or stopped with an error.
 #[derive(Debug, thiserror::Error)]
@@ -136,6 +137,7 @@ pub fn serve(config: &Config) -> Result<(), ServeError> {
     let _ = std::io::stdout().flush();
 
     let mut answered: u64 = 0;
+    let mut sessions = SessionStore::new(config.sessions);
     let on_event = |id: WaitSetAttachmentId<Ipc>| {
         if terminate.load(Ordering::Relaxed) {
             return CallbackProgression::Stop;
@@ -143,11 +145,14 @@ pub fn serve(config: &Config) -> Result<(), ServeError> {
         if id.has_event_from(&requests) {
             // Drain the listener or the WaitSet fires again at once.
             let _ = ports.request_ready.try_wait(|_| {});
-            answered += serve_pending(&ports, &handler, &service.shm_dir);
+            answered += serve_pending(&ports, &handler, &service.shm_dir, &mut sessions);
         } else if id.has_event_from(&cleanup_tick) {
             log_cleanup(node.try_cleanup_dead_nodes());
             // A notification lost to a crashed client must not strand a request.
-            answered += serve_pending(&ports, &handler, &service.shm_dir);
+            answered += serve_pending(&ports, &handler, &service.shm_dir, &mut sessions);
+            // After the clean-up a killed client's port is gone from the service: its
+            // sessions go with it, within one interval of its death.
+            sweep_sessions(&ports, &mut sessions);
         }
         CallbackProgression::Continue
     };
@@ -235,8 +240,33 @@ fn log_cleanup(state: CleanupState) {
     }
 }
 
+/// Ends the sessions whose owner's client port is no longer connected, and the expired ones.
+fn sweep_sessions(ports: &SelectorPorts, sessions: &mut SessionStore) {
+    if sessions.is_empty() {
+        return;
+    }
+    let mut live = std::collections::HashSet::new();
+    ports.service.dynamic_config().list_clients(|client| {
+        live.insert(client.client_id.value());
+        CallbackProgression::Continue
+    });
+    let dropped = sessions.sweep(Some(&live));
+    if dropped > 0 {
+        tracing::info!(
+            dropped,
+            open = sessions.len(),
+            "ended sessions of departed clients or idle ones"
+        );
+    }
+}
+
 /// Answers every request waiting at the server port; returns how many were answered.
-fn serve_pending(ports: &SelectorPorts, handler: &HandlerConfig, shm_dir: &Path) -> u64 {
+fn serve_pending(
+    ports: &SelectorPorts,
+    handler: &HandlerConfig,
+    shm_dir: &Path,
+    sessions: &mut SessionStore,
+) -> u64 {
     let mut answered = 0;
     loop {
         let active = match ports.server.receive() {
@@ -249,7 +279,9 @@ fn serve_pending(ports: &SelectorPorts, handler: &HandlerConfig, shm_dir: &Path)
         };
         let header = *active.user_header();
         let payload: &[u8] = bytemuck::cast_slice(active.payload());
-        let (response_header, words) = answer(&header, payload, handler);
+        let origin = active.origin().value();
+        let (response_header, words) =
+            answer_in_service(&header, payload, handler, sessions, origin);
         let Some((response_header, words)) = fit_in_shm(shm_dir, &header, response_header, words)
         else {
             // Dropping the request without an answer tells its client at once.

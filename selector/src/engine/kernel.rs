@@ -45,7 +45,7 @@ pub(crate) fn feature_scale(
 /// κ = mean over rows of ‖φ‖², accumulated in f64 (f32 squares of large values overflow) in
 /// eight independent lanes, so that the compiler vectorises it (one serial f64 sum over the
 /// N×d entries was 30–80 ms for W1, more than the whole conditioning).
-fn mean_squared_norm(rows: MatrixView<'_, f32>) -> f64 {
+pub(crate) fn mean_squared_norm(rows: MatrixView<'_, f32>) -> f64 {
     if rows.rows == 0 {
         return 0.0;
     }

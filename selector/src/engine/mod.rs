@@ -51,6 +51,7 @@ mod profile;
 mod rng;
 mod sampling;
 mod scores;
+mod session;
 mod variances;
 
 use std::time::Instant;
@@ -62,6 +63,7 @@ pub use error::{EngineError, EngineErrorKind};
 pub use plan::{Precision, Tuning};
 pub use posterior::Space;
 pub use profile::{PhaseStat, Phases, Profile, SamplingReport, TaskEstimate};
+pub use session::{kappa_of, SessionPosterior};
 
 use posterior::Posterior;
 use problem::Problem;
@@ -96,9 +98,46 @@ pub fn rank_profiled(
     opts: &EngineOptions,
     tuning: &Tuning,
 ) -> Result<(RankOutcome, Profile), EngineError> {
+    rank_from(req, opts, tuning, None)
+}
+
+/// Ranks a request against a session's posterior instead of the request's conditioning rows
+/// (which must be empty): the same result, to rounding, as [`rank`] with every row the
+/// session observed as conditioning and the session's ρ², σ_p² and κ. The session is not
+/// changed: the greedy batch conditions a copy of its posterior.
+pub fn rank_in_session(
+    req: &RankRequestView<'_>,
+    session: &SessionPosterior,
+    opts: &EngineOptions,
+) -> Result<RankOutcome, EngineError> {
+    rank_in_session_profiled(req, session, opts, &Tuning::default()).map(|(outcome, _)| outcome)
+}
+
+/// [`rank_in_session`] with explicit [`Tuning`] (its `space` is ignored: the session's
+/// posterior has its own), also returning where the time went.
+pub fn rank_in_session_profiled(
+    req: &RankRequestView<'_>,
+    session: &SessionPosterior,
+    opts: &EngineOptions,
+    tuning: &Tuning,
+) -> Result<(RankOutcome, Profile), EngineError> {
+    session.check_request(req)?;
+    let tuning = Tuning {
+        space: Some(session.space()),
+        ..*tuning
+    };
+    rank_from(req, opts, &tuning, Some(session))
+}
+
+fn rank_from(
+    req: &RankRequestView<'_>,
+    opts: &EngineOptions,
+    tuning: &Tuning,
+    session: Option<&SessionPosterior>,
+) -> Result<(RankOutcome, Profile), EngineError> {
     let started = Instant::now();
     let mut profile = Profile::default();
-    let p = Problem::new(req, opts, tuning)?;
+    let p = Problem::with_scale(req, opts, tuning, session.map(SessionPosterior::scale))?;
     profile::add(&mut profile.phases.setup, started, 0.0);
     profile.space = Some(p.space);
     profile.precision = Some(p.precision);
@@ -109,7 +148,7 @@ pub fn rank_profiled(
 
     let selection = match objective {
         Objective::Amf | Objective::Vtl | Objective::Uncertainty => {
-            let post = conditioned_posterior(&p, &mut profile)?;
+            let post = conditioned_posterior(&p, session, &mut profile)?;
             let per_target =
                 objective == Objective::Amf || (objective == Objective::Vtl && !p.vtl_moment);
             match sampling::sample_size(&p, tuning.exact_budget_flops, per_target) {
@@ -124,7 +163,7 @@ pub fn rank_profiled(
                 greedy::rebalance(&p)
             };
             if want_variances {
-                let post = conditioned_posterior(&p, &mut profile)?;
+                let post = conditioned_posterior(&p, session, &mut profile)?;
                 s.target_variances = Some(gains::initial_variances(&p, &post, &mut profile)?);
             }
             s
@@ -188,9 +227,18 @@ fn sampled(
     Ok(selection)
 }
 
-/// The posterior given the request's conditioning rows.
-fn conditioned_posterior(p: &Problem<'_>, profile: &mut Profile) -> Result<Posterior, EngineError> {
+/// The posterior given the request's conditioning rows, or a copy of the session's.
+fn conditioned_posterior(
+    p: &Problem<'_>,
+    session: Option<&SessionPosterior>,
+    profile: &mut Profile,
+) -> Result<Posterior, EngineError> {
     let started = Instant::now();
+    if let Some(session) = session {
+        let post = session.posterior().clone();
+        profile::add(&mut profile.phases.conditioning, started, 0.0);
+        return Ok(post);
+    }
     let mut post = Posterior::prior(p.space, p.dim, p.noise);
     let rows = p.req.conditioning.rows;
     post.observe_rows(

@@ -53,10 +53,22 @@ pub(crate) struct Problem<'a> {
 }
 
 impl<'a> Problem<'a> {
+    #[cfg(test)]
     pub(crate) fn new(
         req: &RankRequestView<'a>,
         opts: &EngineOptions,
         tuning: &Tuning,
+    ) -> Result<Self, EngineError> {
+        Self::with_scale(req, opts, tuning, None)
+    }
+
+    /// Like [`Problem::new`], with the kernel feature scale sqrt(σ_p²/κ) given (`Some`: a
+    /// session's, whose κ was fixed at open) instead of derived from the request's targets.
+    pub(crate) fn with_scale(
+        req: &RankRequestView<'a>,
+        opts: &EngineOptions,
+        tuning: &Tuning,
+        fixed_scale: Option<f64>,
     ) -> Result<Self, EngineError> {
         let req = *req;
         let dim = req.dim();
@@ -95,7 +107,10 @@ impl<'a> Problem<'a> {
             task_blocks[t as usize].push(b);
         }
 
-        let scale = kernel::feature_scale(&req.params, req.targets)?;
+        let scale = match fixed_scale {
+            Some(scale) => scale,
+            None => kernel::feature_scale(&req.params, req.targets)?,
+        };
         let threads = opts.threads.max(1);
         // Below d ≈ 128 a d×d factorisation takes microseconds; splitting it costs more.
         let big_par = if threads > 1 && dim >= 128 {

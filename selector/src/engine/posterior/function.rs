@@ -24,6 +24,7 @@ use crate::engine::dense::ColMat;
 use crate::engine::error::EngineError;
 
 /// Posterior in function space.
+#[derive(Clone)]
 pub(crate) struct FunctionSpace {
     dim: usize,
     noise: f64,
@@ -41,6 +42,19 @@ impl FunctionSpace {
             rows: ColMat::zeros(dim, 0),
             factor: ColMat::zeros(0, 0),
         }
+    }
+
+    pub(crate) fn dim(&self) -> usize {
+        self.dim
+    }
+
+    pub(crate) fn noise(&self) -> f64 {
+        self.noise
+    }
+
+    /// Ψ_O: the scaled observed rows as columns (d × n).
+    pub(crate) fn observed_columns(&self) -> &ColMat {
+        &self.rows
     }
 
     pub(crate) fn observed(&self) -> usize {

@@ -45,7 +45,9 @@ pub enum Space {
     Function,
 }
 
-/// The posterior over the weights after some observed rows.
+/// The posterior over the weights after some observed rows. Cloning copies the factorisation
+/// (a session's greedy batch conditions a copy, never the session itself).
+#[derive(Clone)]
 pub(crate) enum Posterior {
     Weight(WeightSpace),
     Function(FunctionSpace),
@@ -134,6 +136,27 @@ impl Posterior {
         match self {
             Posterior::Weight(w) => w.solve_blocks(x, blocks, want_solution),
             Posterior::Function(f) => f.solve_blocks(x, blocks, want_solution),
+        }
+    }
+
+    /// The same posterior in weight space: itself if it is there already, else a d×d factor
+    /// built from the observed rows (O(n d² + d³), once; the scaled rows are kept in function
+    /// space, so nothing is lost).
+    pub(crate) fn into_weight_space(self, par: Par) -> Result<Self, EngineError> {
+        match self {
+            Posterior::Weight(_) => Ok(self),
+            Posterior::Function(f) => {
+                let (dim, noise) = (f.dim(), f.noise());
+                let rows = f.observed_columns();
+                let mut w = WeightSpace::prior(dim, noise);
+                let load = |r: Range<usize>, buf: &mut ColMat| {
+                    for (j, c) in r.enumerate() {
+                        buf.col_mut(j).copy_from_slice(rows.col(c));
+                    }
+                };
+                w.observe(rows.ncols(), &load, "conditioning", par)?;
+                Ok(Posterior::Weight(w))
+            }
         }
     }
 
