@@ -28,7 +28,7 @@ The same request can be stored with :func:`save_request` and ranked offline with
 :func:`load_ranking`).
 """
 
-from .client import Client, RequestLoan
+from .client import Client, RequestLoan, Session
 from .errors import (
     ProtocolError,
     RequestRejected,
@@ -49,6 +49,7 @@ __all__ = [
     "ProtocolError",
     "Ranking",
     "RequestLoan",
+    "Session",
     "RequestRejected",
     "SelectorError",
     "SelectorNotRunning",

@@ -57,6 +57,9 @@ KIND_REQUIRED: dict[Kind, tuple[str, ...]] = {
     Kind.RANK: REQUIRED_ARRAYS,
     Kind.POOL: ("pool_embeddings", "pool_traj", "traj_task", "traj_loglik"),
     Kind.GP: ("pool_states", "task_features", "pool_traj", "traj_task", "traj_loglik"),
+    Kind.SESSION_OPEN: ("conditioning",),
+    Kind.SESSION_APPEND: ("conditioning",),
+    Kind.SESSION_RANK: REQUIRED_ARRAYS,
 }
 #: Every request array name of any kind (names are shared only where the contract is).
 ALL_ARRAY_NAMES: tuple[str, ...] = tuple(
@@ -332,6 +335,17 @@ def _check_variance(name: str, value: Any) -> float:
     return number
 
 
+def check_kappa(kappa: Any) -> float:
+    """Return an explicit session kappa as a float > 0 (finite)."""
+    try:
+        number = float(kappa)
+    except (TypeError, ValueError) as err:
+        raise TypeError(f"kappa must be a float; got {type(kappa).__name__}") from err
+    if not (math.isfinite(number) and number > 0.0):
+        raise ValueError(f"kappa must be finite and > 0; got {number}")
+    return number
+
+
 def _check_kernel(kernel: Any) -> Kernel:
     if isinstance(kernel, Kernel):
         return kernel
@@ -468,8 +482,15 @@ def write_header(
     params: RankParams,
     request_id: int,
     kind: Kind = Kind.RANK,
+    *,
+    session_id: int = 0,
+    kappa: float = 0.0,
 ) -> None:
-    """Fill a (possibly uninitialised) request header in place."""
+    """Fill a (possibly uninitialised) request header in place.
+
+    ``session_id`` names the session of the session kinds; ``kappa`` is the explicit kernel
+    normaliser of ``session_open`` (0: none).
+    """
     ctypes.memset(ctypes.addressof(header), 0, ctypes.sizeof(header))
     header.magic = REQUEST_MAGIC
     header.protocol_version = PROTOCOL_VERSION
@@ -489,6 +510,8 @@ def write_header(
     header.state_lengthscale = params.state_lengthscale
     header.task_lengthscale = params.task_lengthscale
     header.payload_bytes = layout.payload_bytes
+    header.session_id = session_id
+    header.kappa = kappa
     for entry, section in zip(header.sections, layout.sections, strict=False):
         entry.field = int(section.field)
         entry.dtype = int(section.dtype)
@@ -711,6 +734,62 @@ def decode_response(
         kernel_residual=math.nan if residual is None else float(residual),
         feature_rank=None if rank is None else int(rank),
     )
+
+
+@dataclass(frozen=True)
+class SessionInfo:
+    """What the answer to ``session_open``, ``session_append`` or ``session_close`` says."""
+
+    session_id: int
+    kappa: float
+    rows: int
+    bytes: int
+
+
+def decode_session_info(
+    header: ResponseHeader,
+    payload_address: int,
+    available_bytes: int | None,
+    *,
+    request_id: int,
+    round_trip: float,
+) -> SessionInfo:
+    """Validate the answer to a session request without a ranking and read its scalars.
+
+    Raises
+    ------
+    ProtocolError
+        If the response is malformed.
+    RequestRejected
+        If the selector refused the request.
+    """
+    _check_envelope(header, request_id)
+    payload_bytes = int(header.payload_bytes)
+    if available_bytes is not None and payload_bytes > available_bytes:
+        raise ProtocolError(
+            f"response claims {payload_bytes} payload bytes but carries {available_bytes}"
+        )
+    values: dict[Field, float] = {}
+    for i in range(min(int(header.n_sections), MAX_SECTIONS)):
+        entry = header.sections[i]
+        if entry.dtype != DType.F64 or entry.ndim != 0 or entry.nbytes != 8:
+            continue
+        if entry.offset + 8 > payload_bytes:
+            raise ProtocolError(f"response section {i} lies outside the payload")
+        raw = byte_view(payload_address + int(entry.offset), 8)
+        try:
+            values[Field(entry.field)] = float(raw.view("<f8")[0])
+        except ValueError:
+            continue
+    try:
+        return SessionInfo(
+            session_id=int(header.session_id),
+            kappa=values[Field.SESSION_KAPPA],
+            rows=int(values[Field.SESSION_ROWS]),
+            bytes=int(values[Field.SESSION_BYTES]),
+        )
+    except KeyError as err:
+        raise ProtocolError(f"session answer lacks section {err.args[0].wire_name}") from err
 
 
 def spec(name: str) -> SectionSpec:

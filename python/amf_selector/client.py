@@ -14,7 +14,7 @@ import iceoryx2 as iox2
 import numpy as np
 
 from . import _encoding as enc
-from .errors import SelectorError, SelectorNotRunning, SelectorTimeout
+from .errors import RequestRejected, SelectorError, SelectorNotRunning, SelectorTimeout
 from .result import Ranking
 from .wire import (
     DEFAULT_INSTANCE,
@@ -27,7 +27,7 @@ from .wire import (
     validate_instance_name,
 )
 
-__all__ = ["Client", "RequestLoan"]
+__all__ = ["Client", "RequestLoan", "Session"]
 
 _PAYLOAD = iox2.Slice[ctypes.c_uint64]
 # Open errors that mean "not there (yet)": retried until connect_timeout.
@@ -41,6 +41,15 @@ _SHM_DIR = "/dev/shm"
 SHM_DIR_ENV = "AMF_SELECTOR_SHM_DIR"
 # Requests larger than this are checked against the free space of shared memory first.
 _SHM_CHECK_BYTES = 1 << 20
+
+
+# Answers without a ranking; every other kind answers with one (enc.decode_response).
+_DECODERS: dict[Kind, Any] = {
+    Kind.PING: enc.decode_ack,
+    Kind.SESSION_OPEN: enc.decode_session_info,
+    Kind.SESSION_APPEND: enc.decode_session_info,
+    Kind.SESSION_CLOSE: enc.decode_session_info,
+}
 
 
 def _error_name(err: BaseException) -> str:
@@ -285,10 +294,21 @@ class Client:
         layout: enc.Layout,
         params: enc.RankParams,
         kind: Kind = Kind.RANK,
+        *,
+        session_id: int = 0,
+        kappa: float = 0.0,
     ) -> Any:
         """Write the header, send, wake the selector and wait for the matching answer."""
         request_id = self._next_request_id()
-        enc.write_header(uninit.user_header().contents, layout, params, request_id, kind)
+        enc.write_header(
+            uninit.user_header().contents,
+            layout,
+            params,
+            request_id,
+            kind,
+            session_id=session_id,
+            kappa=kappa,
+        )
         request = uninit.assume_init()
         start = time.perf_counter()
         try:
@@ -339,7 +359,7 @@ class Client:
             try:
                 header = response.user_header().contents
                 available = int(response.header.number_of_elements) * PAYLOAD_WORD_BYTES
-                decode = enc.decode_ack if kind is Kind.PING else enc.decode_response
+                decode = _DECODERS.get(kind, enc.decode_response)
                 return decode(
                     header,
                     response.payload_ptr,
@@ -504,8 +524,14 @@ class Client:
         return self._request(arrays, params, Kind.RANK)
 
     def _request(
-        self, arrays: dict[str, np.ndarray], params: enc.RankParams, kind: Kind
-    ) -> Ranking:
+        self,
+        arrays: dict[str, np.ndarray],
+        params: enc.RankParams,
+        kind: Kind,
+        *,
+        session_id: int = 0,
+        kappa: float = 0.0,
+    ) -> Any:
         """Lay out checked arrays, copy them into a loan, send and decode the answer."""
         layout = enc.plan_layout({name: array.shape for name, array in arrays.items()}, kind)
         with self._lock:
@@ -517,8 +543,95 @@ class Client:
             except BaseException:
                 uninit.delete()
                 raise
-            ranking: Ranking = self._send(uninit, layout, params, kind)
-            return ranking
+            return self._send(uninit, layout, params, kind, session_id=session_id, kappa=kappa)
+
+    def open_session(
+        self,
+        conditioning: Any = None,
+        *,
+        dim: int | None = None,
+        targets: Any = None,
+        kappa: float | None = None,
+        normalize: bool = True,
+        noise_var: float | None = None,
+        prior_var: float | None = None,
+    ) -> Session:
+        """Open a stateful session: a posterior the selector keeps between requests.
+
+        For policies whose embeddings do not change between rounds (frozen features): open
+        once with the demonstrations so far, :meth:`Session.append` each round's new rows (an
+        incremental update of the factorisation instead of a full one per request) and
+        :meth:`Session.rank` new targets and candidates against it. A session rank equals, to
+        rounding, :meth:`rank` with every row opened and appended as ``conditioning`` and the
+        session's kappa.
+
+        Parameters
+        ----------
+        conditioning : array_like, shape (n_D, d), optional
+            The first conditioning rows (may have 0 rows). ``None``: no rows, then ``dim`` is
+            required.
+        dim : int, optional
+            Embedding dimension d; needed only when ``conditioning`` is ``None`` (otherwise it
+            must agree with it).
+        targets : array_like, shape (N, d), optional
+            Rows whose mean squared norm becomes the session's kernel normaliser kappa (they are
+            not kept). Typical: the first round's targets.
+        kappa : float, optional
+            An explicit kernel normaliser (> 0) instead of ``targets``.
+        normalize : bool, optional
+            With ``False`` kappa is 1 (no normalisation; then neither ``targets`` nor ``kappa``
+            may be given). With ``True`` (default) one of ``targets`` or ``kappa`` is required:
+            a session fixes kappa at open because its factorised rows are scaled by it.
+        noise_var, prior_var : float, optional
+            rho^2 and sigma_p^2 for the session's life (``None``: the selector's defaults).
+
+        Returns
+        -------
+        Session
+            A context manager; :meth:`Session.close` frees the selector's memory.
+
+        Raises
+        ------
+        ValueError, TypeError
+            If an argument cannot be encoded or the kappa choice is ambiguous.
+        RequestRejected
+            If the selector refused (``limit_exceeded`` naming ``session_id`` for too many
+            sessions or ``conditioning`` for too many rows or bytes; NaN; shapes).
+
+        Notes
+        -----
+        The session belongs to this client's iceoryx2 port: another client gets
+        ``not_session_owner``. It ends on :meth:`Session.close`, after the selector's
+        ``sessions.idle_expiry_s`` without use, when this client closes or its process dies
+        (within about one ``service.cleanup_interval_ms``), and when the selector restarts; a
+        later use then raises ``RequestRejected`` with code ``unknown_session``.
+        """
+        if conditioning is None:
+            if dim is None:
+                raise ValueError("open_session needs conditioning rows or dim (for 0 rows)")
+            d = enc.check_int("dim", dim, 1, enc.U32_LIMIT)
+            conditioning = np.empty((0, d), dtype=np.float32)
+        rows = enc.as_array("conditioning", conditioning)
+        if dim is not None and rows.shape[1] != dim:
+            raise ValueError(f"dim = {dim} but conditioning has {rows.shape[1]} columns")
+        if not normalize and (targets is not None or kappa is not None):
+            raise ValueError("normalize=False fixes kappa = 1: pass neither targets nor kappa")
+        if normalize and (targets is None) == (kappa is None):
+            raise ValueError(
+                "a session fixes kappa at open: pass targets (kappa = their mean squared norm) "
+                "or kappa, not both (or normalize=False for kappa = 1)"
+            )
+        arrays = enc.prepare_arrays({"conditioning": rows, "targets": targets}, Kind.SESSION_OPEN)
+        params = enc.make_params(
+            noise_var=noise_var, prior_var=prior_var, normalize=normalize, n_tasks=0
+        )
+        info = self._request(
+            arrays,
+            params,
+            Kind.SESSION_OPEN,
+            kappa=0.0 if kappa is None else enc.check_kappa(kappa),
+        )
+        return Session(self, info, int(rows.shape[1]))
 
     def rank_pool(
         self,
@@ -984,6 +1097,158 @@ class RequestLoan:
         state = "released" if self._released else "held"
         shapes = ", ".join(f"{s.name}={s.shape}" for s in self._layout.sections)
         return f"RequestLoan({shapes}, {state})"
+
+
+class Session:
+    """A stateful session of the selector, opened by :meth:`Client.open_session`.
+
+    Attributes
+    ----------
+    session_id : int
+        The selector's id of the session.
+    dim : int
+        Embedding dimension d of every row and target.
+    kappa : float
+        The kernel normaliser fixed at open.
+    rows : int
+        Conditioning rows the session holds (opened plus appended).
+    bytes : int
+        Bytes the selector's posterior of this session takes.
+    """
+
+    def __init__(self, client: Client, info: enc.SessionInfo, dim: int) -> None:
+        self._client = client
+        self.session_id = info.session_id
+        self.dim = dim
+        self.kappa = info.kappa
+        self.rows = info.rows
+        self.bytes = info.bytes
+        self._closed = False
+
+    @property
+    def closed(self) -> bool:
+        """Whether :meth:`close` was called."""
+        return self._closed
+
+    def _check(self) -> None:
+        if self._closed:
+            raise RuntimeError(f"session {self.session_id:#x} is closed")
+
+    def append(self, rows: Any) -> None:
+        """Condition the session on more rows (an incremental update; 0 rows change nothing).
+
+        Parameters
+        ----------
+        rows : array_like, shape (m, d)
+            Embeddings of newly demonstrated states.
+
+        Raises
+        ------
+        RequestRejected
+            ``non_finite`` or ``bad_shape`` (wrong d) naming ``conditioning``, or
+            ``limit_exceeded`` (``sessions.max_rows``, ``sessions.max_bytes``); the session is
+            unchanged. ``unknown_session`` if it ended.
+        """
+        self._check()
+        arrays = enc.prepare_arrays({"conditioning": rows}, Kind.SESSION_APPEND)
+        params = enc.make_params(n_tasks=0)
+        info = self._client._request(
+            arrays, params, Kind.SESSION_APPEND, session_id=self.session_id
+        )
+        self.rows, self.bytes = info.rows, info.bytes
+
+    def rank(
+        self,
+        *,
+        targets: Any,
+        candidates: Any,
+        candidate_block: Any,
+        block_task: Any,
+        target_weights: Any = None,
+        target_tasks: Any = None,
+        block_weight: Any = None,
+        task_counts: Any = None,
+        objective: str | Objective = "amf",
+        batch_size: int = 1,
+        seed: int = 0,
+        n_tasks: int | None = None,
+    ) -> Ranking:
+        """Rank tasks against the session's posterior; the session is not changed.
+
+        Keywords are those of :meth:`Client.rank` without ``conditioning`` (the session's
+        rows) and without ``noise_var``, ``prior_var`` and ``normalize`` (fixed at open).
+        Greedy batches (``batch_size > 1``) condition a copy of the posterior.
+
+        Returns
+        -------
+        Ranking
+            As :meth:`Client.rank` with every session row as conditioning and the session's
+            kappa.
+        """
+        self._check()
+        arrays = enc.prepare_arrays(
+            {
+                "targets": targets,
+                "target_weights": target_weights,
+                "target_tasks": target_tasks,
+                "candidates": candidates,
+                "candidate_block": candidate_block,
+                "block_task": block_task,
+                "block_weight": block_weight,
+                "task_counts": task_counts,
+            },
+            Kind.SESSION_RANK,
+        )
+        params = enc.make_params(
+            objective=objective,
+            batch_size=batch_size,
+            seed=seed,
+            n_tasks=enc.default_n_tasks(arrays) if n_tasks is None else n_tasks,
+        )
+        ranking: Ranking = self._client._request(
+            arrays, params, Kind.SESSION_RANK, session_id=self.session_id
+        )
+        return ranking
+
+    def close(self) -> None:
+        """Free the session on the selector (idempotent).
+
+        A session that already ended there (expired, or lost to a selector restart) is only
+        marked closed.
+        """
+        if self._closed:
+            return
+        self._closed = True
+        if self._client._closed:
+            return
+        try:
+            self._client._request(
+                {}, enc.make_params(n_tasks=0), Kind.SESSION_CLOSE, session_id=self.session_id
+            )
+        except RequestRejected as err:
+            if err.code != "unknown_session":
+                raise
+
+    def __enter__(self) -> Session:
+        """Return the session itself."""
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        """Close the session."""
+        self.close()
+
+    def __repr__(self) -> str:
+        """Id, size and state."""
+        state = "closed" if self._closed else "open"
+        return (
+            f"Session(id={self.session_id:#x}, d={self.dim}, rows={self.rows}, "
+            f"kappa={self.kappa:.6g}, {state})"
+        )
 
 
 def _default_shm_dir() -> str:

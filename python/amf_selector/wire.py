@@ -30,7 +30,7 @@ REQUEST_MAGIC: int = int.from_bytes(b"AMFq", "little")
 #: ``b"AMFr"`` read as a little-endian u32: the first field of every response header.
 RESPONSE_MAGIC: int = int.from_bytes(b"AMFr", "little")
 #: Bumped on every incompatible change of the wire format.
-PROTOCOL_VERSION: int = 1
+PROTOCOL_VERSION: int = 2
 #: Capacity of a header's section table.
 MAX_SECTIONS: int = 16
 #: Every section starts at a multiple of this many bytes from the payload start.
@@ -91,7 +91,8 @@ class RequestHeader(ctypes.Structure):
     documentation says so (``noise_var``, ``prior_var``, ``temperature``, ``batch_size``,
     ``max_proxies``, ``state_lengthscale``, ``task_lengthscale``). ``temperature`` and
     ``max_proxies`` are read by pool and GP requests, ``kernel`` (a :class:`Kernel` code) and the
-    two lengthscales by GP requests only.
+    two lengthscales by GP requests only. ``session_id`` names the session of the session kinds
+    (0 otherwise); ``kappa`` is an explicit kernel normaliser of ``session_open`` (0: none).
     """
 
     _fields_ = [
@@ -113,6 +114,8 @@ class RequestHeader(ctypes.Structure):
         ("state_lengthscale", ctypes.c_double),
         ("task_lengthscale", ctypes.c_double),
         ("payload_bytes", ctypes.c_uint64),
+        ("session_id", ctypes.c_uint64),
+        ("kappa", ctypes.c_double),
         ("sections", SectionEntry * MAX_SECTIONS),
     ]
 
@@ -123,7 +126,11 @@ class RequestHeader(ctypes.Structure):
 
 
 class ResponseHeader(ctypes.Structure):
-    """The iceoryx2 user header of a response (Rust ``amf::ResponseHeader``)."""
+    """The iceoryx2 user header of a response (Rust ``amf::ResponseHeader``).
+
+    ``session_id`` is the new session's id in the answer to ``session_open``, the request's
+    session for the other session kinds, 0 otherwise.
+    """
 
     _fields_ = [
         ("magic", ctypes.c_uint32),
@@ -137,6 +144,7 @@ class ResponseHeader(ctypes.Structure):
         ("compute_seconds", ctypes.c_double),
         ("encode_seconds", ctypes.c_double),
         ("payload_bytes", ctypes.c_uint64),
+        ("session_id", ctypes.c_uint64),
         ("message", ctypes.c_uint8 * MESSAGE_CAPACITY),
         ("sections", SectionEntry * MAX_SECTIONS),
     ]
@@ -204,12 +212,18 @@ class Kind(_WireEnum):
     section table, does no math and answers with an empty success (a health check); ``POOL``
     is the pool request (embeddings of a trajectory pool, importance weights computed by the
     selector) and ``GP`` the GP request (raw states, task features and an explicit kernel).
+    ``SESSION_OPEN`` … ``SESSION_CLOSE`` open, grow, rank against and close a stateful session
+    (see :meth:`amf_selector.Client.open_session`).
     """
 
     RANK = 1
     PING = 2
     POOL = 3
     GP = 4
+    SESSION_OPEN = 5
+    SESSION_APPEND = 6
+    SESSION_RANK = 7
+    SESSION_CLOSE = 8
 
 
 class Kernel(_WireEnum):
@@ -254,6 +268,11 @@ class Field(_WireEnum):
     DIAG_TARGET_COUNT = 37
     KERNEL_RESIDUAL = 38
     FEATURE_RANK = 39
+    # 40..43 are reserved for the sampled mode's response fields.
+    # Response scalars of the session kinds.
+    SESSION_KAPPA = 44
+    SESSION_ROWS = 45
+    SESSION_BYTES = 46
     # Header fields and parameters, named by errors.
     HEADER = 64
     PAYLOAD = 65
@@ -270,6 +289,8 @@ class Field(_WireEnum):
     KERNEL = 76
     STATE_LENGTHSCALE = 77
     TASK_LENGTHSCALE = 78
+    SESSION_ID = 79
+    KAPPA = 80
 
 
 class ErrorCode(_WireEnum):
@@ -291,6 +312,8 @@ class ErrorCode(_WireEnum):
     UNSUPPORTED = 13
     NUMERICAL = 14
     INTERNAL = 15
+    UNKNOWN_SESSION = 16
+    NOT_SESSION_OWNER = 17
 
 
 class Objective(_WireEnum):
@@ -354,11 +377,30 @@ GP_SECTIONS: tuple[SectionSpec, ...] = (
     SectionSpec(Field.CONDITIONING_TASKS, DType.U32, ("n_D",)),
 )
 
+#: Arrays of a ``session_open`` request: the first rows, and optionally targets fixing kappa.
+SESSION_OPEN_SECTIONS: tuple[SectionSpec, ...] = (
+    SectionSpec(Field.CONDITIONING, DType.F32, ("n_D", "d")),
+    SectionSpec(Field.TARGETS, DType.F32, ("N", "d")),
+)
+
+#: Arrays of a ``session_append`` request.
+SESSION_APPEND_SECTIONS: tuple[SectionSpec, ...] = (
+    SectionSpec(Field.CONDITIONING, DType.F32, ("n_D", "d")),
+)
+
+#: Arrays of a ``session_rank`` request: those of ``rank`` but ``conditioning``.
+SESSION_RANK_SECTIONS: tuple[SectionSpec, ...] = tuple(
+    spec for spec in REQUEST_SECTIONS if spec.field is not Field.CONDITIONING
+)
+
 #: The arrays of each request kind that carries arrays.
 KIND_SECTIONS: dict[Kind, tuple[SectionSpec, ...]] = {
     Kind.RANK: REQUEST_SECTIONS,
     Kind.POOL: POOL_SECTIONS,
     Kind.GP: GP_SECTIONS,
+    Kind.SESSION_OPEN: SESSION_OPEN_SECTIONS,
+    Kind.SESSION_APPEND: SESSION_APPEND_SECTIONS,
+    Kind.SESSION_RANK: SESSION_RANK_SECTIONS,
 }
 
 #: Response arrays.
@@ -458,6 +500,9 @@ __all__ = [
     "REQUEST_SECTIONS",
     "RESPONSE_MAGIC",
     "RESPONSE_SECTIONS",
+    "SESSION_APPEND_SECTIONS",
+    "SESSION_OPEN_SECTIONS",
+    "SESSION_RANK_SECTIONS",
     "DType",
     "ErrorCode",
     "Field",

@@ -41,7 +41,9 @@ def unique_instance(tag: str = "pytest") -> str:
 class RunningSelector:
     """A ``amf-selector serve --instance NAME`` subprocess."""
 
-    def __init__(self, binary: Path, instance: str, log_dir: Path) -> None:
+    def __init__(
+        self, binary: Path, instance: str, log_dir: Path, extra_args: tuple[str, ...] = ()
+    ) -> None:
         self.binary = binary
         self.instance = instance
         self.stderr_path = log_dir / f"{instance}.stderr.log"
@@ -49,7 +51,7 @@ class RunningSelector:
         self._ready = threading.Event()
         self._stderr = open(self.stderr_path, "w+b")  # closed in stop()
         self.proc = subprocess.Popen(
-            [str(binary), "serve", "--instance", instance],
+            [str(binary), "serve", "--instance", instance, *extra_args],
             stdin=subprocess.DEVNULL,
             stdout=subprocess.PIPE,
             stderr=self._stderr,

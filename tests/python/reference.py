@@ -142,8 +142,13 @@ def reference_rank(
     batch_size: int = 1,
     seed: int = 0,
     n_tasks: int | None = None,
+    kappa: float | None = None,
 ) -> ReferenceResult:
-    """Answer a ``rank`` request by brute force (keyword arguments as ``Client.rank``)."""
+    """Answer a ``rank`` request by brute force (keyword arguments as ``Client.rank``).
+
+    ``kappa``, when given, is the kernel normaliser itself (as a session fixes it at open),
+    whatever ``normalize`` says.
+    """
     if objective not in OBJECTIVES:
         raise ValueError(f"unknown objective {objective!r}")
     x_targets = _f64(targets)
@@ -167,7 +172,8 @@ def reference_rank(
             n_tasks = int(max(ids)) + 1
     rho2 = DEFAULT_NOISE_VAR if noise_var is None else float(noise_var)
     sigma2 = DEFAULT_PRIOR_VAR if prior_var is None else float(prior_var)
-    kappa = float(np.mean(np.einsum("ij,ij->i", x_targets, x_targets))) if normalize else 1.0
+    if kappa is None:
+        kappa = float(np.mean(np.einsum("ij,ij->i", x_targets, x_targets))) if normalize else 1.0
     gp = _GP(sigma2 / kappa, rho2)
 
     return _rank_core(
