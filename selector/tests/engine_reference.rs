@@ -19,7 +19,8 @@
 use amf_bridge::outcome::{ComputeMode, RankOutcome};
 use amf_bridge::view::{MatrixView, Objective, RankParams, RankRequestView};
 use amf_selector::engine::{
-    rank, rank_profiled, EngineErrorKind, EngineOptions, Precision, Space, Tuning,
+    rank, rank_in_session_profiled, rank_profiled, EngineErrorKind, EngineOptions, Precision,
+    SessionPosterior, Space, Tuning,
 };
 
 // ---------------------------------------------------------------------------------------------
@@ -574,6 +575,47 @@ fn check_against_reference(req: &Req, label: &str) {
 /// [`check_against_reference`] for one engine path.
 fn check_path(req: &Req, label: &str, path: &Path) {
     let out = run_path(req, path);
+    check_outcome(req, label, path, out);
+}
+
+/// The request ranked against a session: opened with the first `first` conditioning rows (κ as
+/// the request's `normalize` gives it: the targets' mean squared norm, or 1), the others
+/// appended `step` at a time with an empty append in between, then ranked without
+/// conditioning. Returns the outcome and the space the session ended in.
+fn run_session(req: &Req, first: usize, step: usize) -> (RankOutcome, Space) {
+    let d = req.d;
+    let p = req.params;
+    let view = req.view();
+    let kappa = if p.normalize {
+        amf_selector::engine::kappa_of(view.targets).unwrap()
+    } else {
+        1.0
+    };
+    let opts = EngineOptions::default();
+    let mut session = SessionPosterior::new(d, p.noise_var, p.prior_var, kappa).unwrap();
+    let n = req.n_cond();
+    let first = first.min(n);
+    let rows = |a: usize, b: usize| MatrixView::new(&req.cond[a * d..b * d], b - a, d).unwrap();
+    session.append(rows(0, first), &opts).unwrap();
+    let mut at = first;
+    while at < n {
+        let end = (at + step.max(1)).min(n);
+        session.append(rows(at, end), &opts).unwrap();
+        session.append(rows(end, end), &opts).unwrap();
+        at = end;
+    }
+    assert_eq!(session.rows(), n);
+    let mut bare = req.clone();
+    bare.cond.clear();
+    let (out, _) = rank_in_session_profiled(&bare.view(), &session, &opts, &Tuning::default())
+        .unwrap_or_else(|e| panic!("session rank failed: {e}\n{req:?}"));
+    // The rank conditioned a copy: the session still holds exactly its rows.
+    assert_eq!(session.rows(), n);
+    (out, session.space())
+}
+
+/// Checks an engine outcome of `req` against the reference's greedy loop.
+fn check_outcome(req: &Req, label: &str, path: &Path, out: RankOutcome) {
     assert_sorted(&out, label);
     let r = Reference::new(req);
     let objective = req.params.objective;
@@ -735,6 +777,47 @@ fn random_requests_match_dense_reference() {
     }
     assert_eq!(cases, 120);
     report_worst("random requests");
+}
+
+/// Sessions: random requests (d up to 64, every objective, B up to 5, normalize on and off) and
+/// the adversarial ones, their conditioning opened in part and appended in chunks (one row at a
+/// time included), ranked against the session: the reference with all rows as conditioning
+/// and the same κ. Both spaces occur, and sessions that switch from function to weight space.
+#[test]
+fn sessions_match_dense_reference() {
+    let mut rng = SplitMix(20_261_207);
+    let mut spaces = std::collections::BTreeSet::new();
+    let mut cases = 0;
+    for d in [1usize, 3, 17, 64] {
+        for objective in Objective::ALL {
+            for n_d in [0, 1 + rng.below(5), d + 1 + rng.below(10)] {
+                let normalize = cases % 2 == 0;
+                let batch = [1, 3, 5][cases % 3];
+                let req = random_request(&mut rng, d, n_d, objective, normalize, batch);
+                for (first, step) in [(0, 1), (n_d / 2, 3)] {
+                    let label = format!(
+                        "session case {cases}: d={d} n_D={n_d} open {first} step {step} {} normalize={normalize} B={batch}",
+                        objective.name()
+                    );
+                    let (out, space) = run_session(&req, first, step);
+                    spaces.insert(format!("{space:?}"));
+                    check_outcome(&req, &label, &Path::default_path(), out);
+                }
+                cases += 1;
+            }
+        }
+    }
+    for (label, req) in adversarial_cases() {
+        let (out, _) = run_session(&req, 1, 2);
+        check_outcome(
+            &req,
+            &format!("session {label}"),
+            &Path::default_path(),
+            out,
+        );
+    }
+    assert_eq!(spaces.len(), 2, "both spaces: {spaces:?}");
+    report_worst("sessions");
 }
 
 /// A base request for the adversarial cases: 3 tasks with 2 blocks each in d = 6.
