@@ -147,7 +147,7 @@ fn cases() -> Vec<Case> {
             "protocol version from the future",
             VersionMismatch,
             F::Header,
-            &["protocol version 2"],
+            &["client speaks protocol version"],
             || with_header(|h| h.protocol_version = PROTOCOL_VERSION + 1),
         ),
         case(
