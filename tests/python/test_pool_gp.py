@@ -543,7 +543,16 @@ def test_kernel_and_kind_codes():
     from amf_selector import wire
 
     assert wire.Kernel.table() == {"rbf": 0, "matern52": 1}
-    assert wire.Kind.table() == {"rank": 1, "ping": 2, "pool": 3, "gp": 4}
+    assert wire.Kind.table() == {
+        "rank": 1,
+        "ping": 2,
+        "pool": 3,
+        "gp": 4,
+        "session_open": 5,
+        "session_append": 6,
+        "session_rank": 7,
+        "session_close": 8,
+    }
     header = wire.RequestHeader()
     assert wire.RequestHeader.kernel.offset == 76
     assert wire.RequestHeader.payload_bytes.offset == 96
