@@ -200,3 +200,15 @@ def test_a_budget_that_is_not_positive_is_refused(selector_bin: Path, tmp_path: 
     )
     assert proc.returncode != 0
     assert "engine.exact_budget_gflop" in proc.stderr
+
+
+def test_session_ranks_are_sampled_against_the_sessions_posterior(budget_client):
+    request = large_request(8)
+    conditioning = request.pop("conditioning")
+    ref = reference_rank(**request, conditioning=conditioning)
+    with budget_client.open_session(conditioning[:12], targets=request["targets"]) as session:
+        session.append(conditioning[12:])
+        got = session.rank(**{k: v for k, v in request.items() if k != "conditioning"})
+    assert got.mode == "sampled" and got.sampling is not None
+    exact = dict(zip(ref.tasks.tolist(), ref.scores.tolist(), strict=True))
+    assert np.all(np.abs(z_scores(got, exact)) < 5.0)

@@ -51,6 +51,7 @@ mod profile;
 mod rng;
 mod sampling;
 mod scores;
+mod session;
 mod variances;
 
 use std::time::Instant;
@@ -62,6 +63,7 @@ pub use error::{EngineError, EngineErrorKind};
 pub use plan::{Precision, Tuning};
 pub use posterior::Space;
 pub use profile::{PhaseStat, Phases, Profile, SamplingReport, TaskEstimate};
+pub use session::{kappa_of, SessionPosterior};
 
 use posterior::Posterior;
 use problem::Problem;
@@ -75,6 +77,16 @@ pub struct EngineOptions {
     /// Floating-point operations beyond which the per-target objectives sample the target
     /// rows instead of visiting all of them (see `sampling`); `None` is always exact.
     pub exact_budget_flops: Option<f64>,
+}
+
+impl EngineOptions {
+    /// The default [`Tuning`] with these options' exact budget.
+    fn tuning(&self) -> Tuning {
+        Tuning {
+            exact_budget_flops: self.exact_budget_flops,
+            ..Tuning::default()
+        }
+    }
 }
 
 impl Default for EngineOptions {
@@ -93,11 +105,7 @@ impl Default for EngineOptions {
 /// target norms under `normalize`, all-zero target weights), `Numerical` when a factorisation
 /// fails or a gain is not finite.
 pub fn rank(req: &RankRequestView<'_>, opts: &EngineOptions) -> Result<RankOutcome, EngineError> {
-    let tuning = Tuning {
-        exact_budget_flops: opts.exact_budget_flops,
-        ..Tuning::default()
-    };
-    rank_profiled(req, opts, &tuning).map(|(outcome, _)| outcome)
+    rank_profiled(req, opts, &opts.tuning()).map(|(outcome, _)| outcome)
 }
 
 /// [`rank`] with explicit [`Tuning`], also returning where the time went.
@@ -106,9 +114,46 @@ pub fn rank_profiled(
     opts: &EngineOptions,
     tuning: &Tuning,
 ) -> Result<(RankOutcome, Profile), EngineError> {
+    rank_from(req, opts, tuning, None)
+}
+
+/// Ranks a request against a session's posterior instead of the request's conditioning rows
+/// (which must be empty): the same result, to rounding, as [`rank`] with every row the
+/// session observed as conditioning and the session's ρ², σ_p² and κ. The session is not
+/// changed: the greedy batch conditions a copy of its posterior.
+pub fn rank_in_session(
+    req: &RankRequestView<'_>,
+    session: &SessionPosterior,
+    opts: &EngineOptions,
+) -> Result<RankOutcome, EngineError> {
+    rank_in_session_profiled(req, session, opts, &opts.tuning()).map(|(outcome, _)| outcome)
+}
+
+/// [`rank_in_session`] with explicit [`Tuning`] (its `space` is ignored: the session's
+/// posterior has its own), also returning where the time went.
+pub fn rank_in_session_profiled(
+    req: &RankRequestView<'_>,
+    session: &SessionPosterior,
+    opts: &EngineOptions,
+    tuning: &Tuning,
+) -> Result<(RankOutcome, Profile), EngineError> {
+    session.check_request(req)?;
+    let tuning = Tuning {
+        space: Some(session.space()),
+        ..*tuning
+    };
+    rank_from(req, opts, &tuning, Some(session))
+}
+
+fn rank_from(
+    req: &RankRequestView<'_>,
+    opts: &EngineOptions,
+    tuning: &Tuning,
+    session: Option<&SessionPosterior>,
+) -> Result<(RankOutcome, Profile), EngineError> {
     let started = Instant::now();
     let mut profile = Profile::default();
-    let p = Problem::new(req, opts, tuning)?;
+    let p = Problem::with_scale(req, opts, tuning, session.map(SessionPosterior::scale))?;
     profile::add(&mut profile.phases.setup, started, 0.0);
     profile.space = Some(p.space);
     profile.precision = Some(p.precision);
@@ -119,7 +164,7 @@ pub fn rank_profiled(
 
     let selection = match objective {
         Objective::Amf | Objective::Vtl | Objective::Uncertainty => {
-            let post = conditioned_posterior(&p, &mut profile)?;
+            let post = conditioned_posterior(&p, session, &mut profile)?;
             let per_target =
                 objective == Objective::Amf || (objective == Objective::Vtl && !p.vtl_moment);
             match sampling::sample_size(&p, tuning.exact_budget_flops, per_target) {
@@ -134,7 +179,7 @@ pub fn rank_profiled(
                 greedy::rebalance(&p)
             };
             if want_variances {
-                let post = conditioned_posterior(&p, &mut profile)?;
+                let post = conditioned_posterior(&p, session, &mut profile)?;
                 s.target_variances = Some(gains::initial_variances(&p, &post, &mut profile)?);
             }
             s
@@ -224,9 +269,18 @@ fn sampled(
     Ok(selection)
 }
 
-/// The posterior given the request's conditioning rows.
-fn conditioned_posterior(p: &Problem<'_>, profile: &mut Profile) -> Result<Posterior, EngineError> {
+/// The posterior given the request's conditioning rows, or a copy of the session's.
+fn conditioned_posterior(
+    p: &Problem<'_>,
+    session: Option<&SessionPosterior>,
+    profile: &mut Profile,
+) -> Result<Posterior, EngineError> {
     let started = Instant::now();
+    if let Some(session) = session {
+        let post = session.posterior().clone();
+        profile::add(&mut profile.phases.conditioning, started, 0.0);
+        return Ok(post);
+    }
     let mut post = Posterior::prior(p.space, p.dim, p.noise);
     let rows = p.req.conditioning.rows;
     post.observe_rows(
