@@ -1,9 +1,13 @@
 //! Request validation of every kind (`decode_request`, `decode_pool_request`,
-//! `decode_gp_request`, `decode_ping`) under the default and under tight limits: never panics,
-//! and whatever it accepts satisfies the contract's invariants.
+//! `decode_gp_request`, `decode_ping`, the `decode_session_*` family) under the default and
+//! under tight limits: never panics, and whatever it accepts satisfies the contract's
+//! invariants.
 #![no_main]
 
-use amf_bridge::decode::{decode_gp_request, decode_ping, decode_pool_request, decode_request};
+use amf_bridge::decode::{
+    decode_gp_request, decode_ping, decode_pool_request, decode_request, decode_session_append,
+    decode_session_close, decode_session_open, decode_session_rank, KappaSource,
+};
 use amf_bridge::limits::{Limits, ParamDefaults};
 use amf_bridge::wire::RequestHeader;
 use amf_fuzz::{bytes, check_matrix, contiguous, ids_below, split, within};
@@ -87,6 +91,35 @@ fuzz_target!(|data: &[u8]| {
                 ids_below(c.tasks, t);
             }
             assert!(v.gp.state_lengthscale > 0.0 && v.gp.task_lengthscale > 0.0);
+        }
+        let _ = decode_session_close(&header, payload, &limits);
+        if let Ok(v) = decode_session_open(&header, payload, &limits, &defaults) {
+            check_matrix(&v.conditioning, payload);
+            assert!(v.conditioning.cols >= 1);
+            assert!(v.noise_var > 0.0 && v.prior_var > 0.0);
+            match v.kappa {
+                KappaSource::One => {}
+                KappaSource::Explicit(k) => assert!(k.is_finite() && k > 0.0),
+                KappaSource::Targets(t) => {
+                    check_matrix(&t, payload);
+                    assert_eq!(t.cols, v.conditioning.cols);
+                }
+            }
+        }
+        // A session's dimension comes from its open; try a few.
+        for dim in [1, 8, 16] {
+            if let Ok(rows) = decode_session_append(&header, payload, &limits, dim) {
+                check_matrix(&rows, payload);
+                assert_eq!(rows.cols, dim);
+            }
+            if let Ok(v) = decode_session_rank(&header, payload, &limits, &defaults, dim) {
+                check_matrix(&v.targets, payload);
+                check_matrix(&v.candidates, payload);
+                assert_eq!((v.targets.cols, v.candidates.cols), (dim, dim));
+                assert_eq!(v.conditioning.rows, 0);
+                contiguous(v.candidate_block, v.block_task.len());
+                ids_below(v.block_task, v.params.n_tasks as usize);
+            }
         }
     }
 });

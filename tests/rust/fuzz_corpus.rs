@@ -1,4 +1,5 @@
-//! The seed corpus of the fuzz targets in `fuzz/`: real encoded requests of every kind (and
+//! The seed corpus of the fuzz targets in `fuzz/`: real encoded requests of every kind, the
+//! session kinds included (and
 //! a few malformed ones close to the boundaries), and real encoded answers (successes of every
 //! shape, with and without the GP and sampling sections, and errors), in the targets' input format (header
 //! bytes, then payload bytes). The answers are built from fixed outcomes, not by the engine, so
@@ -14,6 +15,9 @@ use std::path::Path;
 use amf_bridge::error::WireError;
 use amf_bridge::outcome::{
     Answer, ComputeMode, RankOutcome, RankedTask, SamplingSummary, TaskDiagnostics, Timings,
+};
+use amf_bridge::request::{
+    encode_session_append, encode_session_close, SessionKappa, SessionOpenRequest,
 };
 use amf_bridge::response::{encode_answer, error_response};
 use amf_bridge::view::Objective;
@@ -65,6 +69,22 @@ fn requests() -> Vec<(String, RequestHeader, Vec<u64>)> {
     let (mut h, p) = request(6, 8, 2, Objective::Amf).encode(26);
     h.payload_bytes -= 4;
     out.push(("truncated".into(), h, p));
+    // The session kinds, at d = 8 (one of the dimensions the fuzz target tries).
+    let session = request(7, 10, 8, Objective::Amf);
+    let open = SessionOpenRequest {
+        conditioning: session.conditioning.clone().unwrap(),
+        kappa: SessionKappa::Targets(session.targets.clone()),
+        noise_var: None,
+        prior_var: None,
+    };
+    let (h, p) = open.encode(27);
+    out.push(("session-open".into(), h, p));
+    let (h, p) = encode_session_append(28, 1 << 32 | 1, &session.targets);
+    out.push(("session-append".into(), h, p));
+    let (h, p) = session.encode_session_rank(29, 1 << 32 | 1);
+    out.push(("session-rank".into(), h, p));
+    let (h, p) = encode_session_close(30, 1 << 32 | 1);
+    out.push(("session-close".into(), h, p));
     out
 }
 
