@@ -499,11 +499,18 @@ pub fn gp_request() -> GpRequest {
     }
 }
 
-/// Merges `value` into `benches/results/reliability.json` under `section`.
+/// Merges `value` into the reliability figures under `section`: the committed
+/// `benches/results/reliability.json` when `AMF_RECORD_FIGURES=1` (to refresh the README's
+/// numbers), else `target/reliability.json`, so that a test run leaves the tree clean.
 pub fn record_figures(section: &str, value: serde_json::Value) {
     static LOCK: Mutex<()> = Mutex::new(());
     let _guard = LOCK.lock().unwrap_or_else(|e| e.into_inner());
-    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../benches/results/reliability.json");
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    let path = if std::env::var("AMF_RECORD_FIGURES").as_deref() == Ok("1") {
+        root.join("benches/results/reliability.json")
+    } else {
+        root.join("target/reliability.json")
+    };
     let mut all: serde_json::Map<String, serde_json::Value> = std::fs::read_to_string(&path)
         .ok()
         .and_then(|t| serde_json::from_str(&t).ok())
