@@ -136,7 +136,8 @@ pub struct PoolPlan {
     pub target_weights: Vec<f32>,
     /// Task of target row `c·S + s` (that is, c).
     pub target_tasks: Vec<u32>,
-    /// Blocks by task, heaviest first within a task; blocks of weight 0 (in f32) left out.
+    /// Blocks by task, in pool (trajectory) order within a task; blocks of weight 0 (in f32)
+    /// left out.
     pub blocks: Vec<ProxyBlock>,
     pub traj_task: Vec<u32>,
 }
@@ -165,6 +166,7 @@ impl PoolPlan {
                 target_weights.push((mu_c * w[i] / ranges[i].len() as f64) as f32);
                 target_tasks.push(c as u32);
             }
+            let first = blocks.len();
             for (j, weight) in proxy_blocks(w, params.max_proxies) {
                 let weight = weight as f32;
                 if weight > 0.0 {
@@ -175,6 +177,10 @@ impl PoolPlan {
                     });
                 }
             }
+            // Pool order within a task, so that keeping every block lays the candidates out
+            // exactly as the pair matrix (see `ReducedRequest::new`). The greedy step's
+            // "heaviest block, ties: the first" still means ties to the smaller trajectory id.
+            blocks[first..].sort_by_key(|b| b.traj);
         }
         Self {
             n_tasks,
@@ -198,8 +204,8 @@ pub enum ConditioningRows<'a> {
     Explicit(MatrixView<'a, f32>),
 }
 
-/// A generic `rank` request built from a [`PoolPlan`]: owned buffers, plus the pair rows
-/// borrowed as targets.
+/// A generic `rank` request built from a [`PoolPlan`]: the pair rows borrowed as targets, and
+/// as candidates too when every (task, trajectory) block is kept; small owned index arrays.
 #[derive(Debug, Clone)]
 pub struct ReducedRequest<'a> {
     pub params: RankParams,
@@ -208,7 +214,9 @@ pub struct ReducedRequest<'a> {
     pub target_weights: Vec<f32>,
     pub target_tasks: Vec<u32>,
     pub conditioning: Cow<'a, [f32]>,
-    pub candidates: Vec<f32>,
+    /// Borrowed from the pair matrix when every block is kept (it then is the pair matrix,
+    /// block by block); otherwise a copy of the kept blocks' rows only.
+    pub candidates: Cow<'a, [f32]>,
     pub candidate_block: Vec<u32>,
     pub block_task: Vec<u32>,
     pub block_weight: Vec<f32>,
@@ -244,13 +252,20 @@ impl<'a> ReducedRequest<'a> {
             .iter()
             .map(|b| plan.ranges[b.traj as usize].len())
             .sum();
-        let mut candidates = Vec::with_capacity(n_rows * d);
         let mut candidate_block = Vec::with_capacity(n_rows);
         for (k, b) in plan.blocks.iter().enumerate() {
             let range = &plan.ranges[b.traj as usize];
-            candidates.extend_from_slice(rows_of(b.task as usize, range));
             candidate_block.extend(std::iter::repeat_n(k as u32, range.len()));
         }
+        let candidates = if keeps_every_block_in_pair_order(plan) {
+            Cow::Borrowed(pairs.data)
+        } else {
+            let mut rows = Vec::with_capacity(n_rows * d);
+            for b in &plan.blocks {
+                rows.extend_from_slice(rows_of(b.task as usize, &plan.ranges[b.traj as usize]));
+            }
+            Cow::Owned(rows)
+        };
         Self {
             params,
             targets: pairs,
@@ -289,6 +304,29 @@ impl<'a> ReducedRequest<'a> {
             task_counts: self.task_counts,
         }
     }
+}
+
+/// Whether the plan's blocks, stacked, are exactly the pair matrix: every task keeps every
+/// trajectory, in pool order, and the trajectories tile the pool's states in order.
+fn keeps_every_block_in_pair_order(plan: &PoolPlan) -> bool {
+    let m = plan.ranges.len();
+    let tiles = plan
+        .ranges
+        .iter()
+        .scan(0, |next, r| {
+            let ok = r.start == *next;
+            *next = r.end;
+            Some(ok)
+        })
+        .all(|ok| ok)
+        && plan.ranges.last().map_or(0, |r| r.end) == plan.n_states;
+    tiles
+        && plan.blocks.len() == plan.n_tasks * m
+        && plan
+            .blocks
+            .iter()
+            .enumerate()
+            .all(|(k, b)| b.task as usize == k / m && b.traj as usize == k % m)
 }
 
 /// Ranks the engine's reduction of `plan` and reports the plan's effective sample sizes.
@@ -478,12 +516,12 @@ mod tests {
             .collect();
         assert!((per_task[0] - 0.75).abs() < 1e-6 && (per_task[1] - 0.25).abs() < 1e-6);
         assert_eq!(plan.target_tasks, vec![0, 0, 0, 0, 0, 1, 1, 1, 1, 1]);
-        // Two blocks per task, heaviest first, weights summing to 1 per task.
+        // Two blocks per task, in pool order, weights summing to 1 per task.
         assert_eq!(plan.blocks.len(), 4);
         for c in 0..2u32 {
             let bs: Vec<&ProxyBlock> = plan.blocks.iter().filter(|b| b.task == c).collect();
             assert_eq!(bs.len(), 2);
-            assert!(bs[0].weight >= bs[1].weight);
+            assert!(bs[0].traj < bs[1].traj);
             let total: f32 = bs.iter().map(|b| b.weight).sum();
             assert!((total - 1.0).abs() < 1e-6);
         }
@@ -493,6 +531,7 @@ mod tests {
             let mut idx = vec![0u32, 1, 2];
             idx.sort_by(|&a, &b| w0[b as usize].total_cmp(&w0[a as usize]).then(a.cmp(&b)));
             idx.truncate(2);
+            idx.sort();
             idx
         };
         let got: Vec<u32> = plan
@@ -522,7 +561,11 @@ mod tests {
         // One-hot weights: one block per task (the zero-weight ones are left out).
         assert_eq!(r.block_task, vec![0, 1]);
         assert_eq!(r.block_weight, vec![1.0, 1.0]);
-        assert_eq!(r.candidates, vec![0.0, 1.0, 12.0]);
+        assert_eq!(&*r.candidates, &[0.0, 1.0, 12.0]);
+        assert!(
+            matches!(r.candidates, Cow::Owned(_)),
+            "blocks were left out: a copy"
+        );
         assert_eq!(r.candidate_block, vec![0, 0, 1]);
         let v = r.view();
         assert_eq!(v.targets.rows, 6);
@@ -538,5 +581,27 @@ mod tests {
             None,
         );
         assert_eq!(empty.view().conditioning.rows, 0);
+    }
+
+    #[test]
+    fn keeping_every_block_borrows_the_pair_matrix_as_candidates() {
+        // T = 2, S = 3 (trajectories [0, 0, 1]), d = 1, equal likelihoods: no weight is 0.
+        let pairs: Vec<f32> = vec![0.0, 1.0, 2.0, 10.0, 11.0, 12.0];
+        let p = pool(&[0, 0, 1], &[0, 1], &[0.0; 4], 2);
+        let plan = PoolPlan::new(&p, 2, &PoolParams::default());
+        let view = MatrixView::new(&pairs, 6, 1).unwrap();
+        let params = RankParams {
+            n_tasks: 2,
+            ..RankParams::default()
+        };
+        let r = ReducedRequest::new(&plan, view, ConditioningRows::Default, params, None);
+        assert!(
+            matches!(r.candidates, Cow::Borrowed(_)),
+            "no copy of the pool"
+        );
+        assert_eq!(r.candidates.as_ptr(), pairs.as_ptr());
+        assert_eq!(r.candidate_block, vec![0, 0, 1, 2, 2, 3]);
+        assert_eq!(r.block_task, vec![0, 0, 1, 1]);
+        assert_eq!(r.view().candidates.rows, 6);
     }
 }
