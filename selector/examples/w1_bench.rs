@@ -4,8 +4,8 @@
 //!
 //! ```text
 //! cargo run --release -p amf-selector --example w1_bench -- [--w2] [--repeats 3]
-//!     [--threads 2] [--out PATH] [--paths] [--w2-memory] [--quick]
-//!     [--panel-kib K] [--chunk ROWS] [--transform-cols COLS]
+//!     [--threads 2] [--out PATH] [--paths] [--w2-memory] [--quick] [--skip-w1]
+//!     [--panel-kib K] [--chunk ROWS] [--transform-cols COLS] [--peak-only]
 //! ```
 //!
 //! Workloads (synthetic, i.i.d. uniform(−0.5, 0.5) embeddings, as in the lead's timing test):
@@ -485,6 +485,47 @@ fn print_workload(v: &Value) {
     }
 }
 
+/// activeft's problem (benches/activeft_comparison.py): `vtl`, 10 of 10,000 one-row blocks,
+/// d = 512, 1,000 targets, kernel xᵀx', noise 0.01; prints the engine's profile.
+fn aft_profile() {
+    let (r, n, d) = (10_000, 1_000, 512);
+    let mut rng = SplitMix(7);
+    let targets: Vec<f32> = (0..n * d).map(|_| rng.unif()).collect();
+    let candidates: Vec<f32> = (0..r * d).map(|_| rng.unif()).collect();
+    let ids: Vec<u32> = (0..r as u32).collect();
+    let view = RankRequestView {
+        params: RankParams {
+            objective: Objective::Vtl,
+            batch_size: 10,
+            n_tasks: r as u32,
+            noise_var: 0.01,
+            prior_var: 1.0,
+            normalize: false,
+            ..RankParams::default()
+        },
+        conditioning: MatrixView::new(&[], 0, d).unwrap(),
+        targets: MatrixView::new(&targets, n, d).unwrap(),
+        target_weights: None,
+        target_tasks: None,
+        candidates: MatrixView::new(&candidates, r, d).unwrap(),
+        candidate_block: &ids,
+        block_task: &ids,
+        block_weight: None,
+        task_counts: None,
+    };
+    for _ in 0..3 {
+        let started = Instant::now();
+        let (out, profile) =
+            rank_profiled(&view, &EngineOptions::default(), &Tuning::default()).expect("rank");
+        println!(
+            "{:.4} s picks {:?}\n{}",
+            started.elapsed().as_secs_f64(),
+            out.picks,
+            serde_json::to_string(&profile).unwrap()
+        );
+    }
+}
+
 /// Child mode: build the workload, run it once, print the extra resident set as JSON.
 fn memory_probe(name: &str, tuning: Tuning) {
     let shape = if name == "W2" { W2 } else { W1 };
@@ -547,11 +588,21 @@ fn main() {
     {
         base.transform_columns = cols;
     }
+    if args.iter().any(|a| a == "--aft") {
+        aft_profile();
+        return;
+    }
     if let Some(i) = args.iter().position(|a| a == "--memory-probe") {
         memory_probe(args.get(i + 1).map_or("W1", String::as_str), base);
         return;
     }
     let flag = |name: &str| args.iter().any(|a| a == name);
+    if flag("--peak-only") {
+        // For the end-to-end harness (benches/e2e.py): the GEMM peak of this machine as JSON.
+        let peak = measure_peak(3);
+        println!("{}", serde_json::to_string(&peak).unwrap());
+        return;
+    }
     let value = |name: &str| {
         args.iter()
             .position(|a| a == name)
@@ -564,7 +615,9 @@ fn main() {
     eprintln!("load average {}", load_average());
     // --quick: no memory probe and no peak (for tuning runs); the bound is then meaningless.
     let quick = flag("--quick");
-    let memory_w1 = if quick {
+    // --skip-w1 (with --w2): W2 alone, e.g. on a quiet machine; the peak is measured before it.
+    let skip_w1 = flag("--skip-w1");
+    let memory_w1 = if quick || skip_w1 {
         Value::Null
     } else {
         probe_in_child("W1", &args)
@@ -578,15 +631,27 @@ fn main() {
     eprintln!("peak {peak_before:?}");
 
     let mut workloads = Vec::new();
-    let w1 = Request::new(W1);
-    let mut runs = vec![run(
-        &w1,
-        &format!("amf, {threads} threads (default plan)"),
-        threads,
-        base,
-        repeats,
-    )];
-    if flag("--paths") {
+    let w1 = Request::new(if skip_w1 {
+        Shape {
+            targets: 0,
+            conditioning: 0,
+            ..W1
+        }
+    } else {
+        W1
+    });
+    let mut runs = if skip_w1 {
+        Vec::new()
+    } else {
+        vec![run(
+            &w1,
+            &format!("amf, {threads} threads (default plan)"),
+            threads,
+            base,
+            repeats,
+        )]
+    };
+    if flag("--paths") && !skip_w1 {
         let force = |space, precision| Tuning {
             space: Some(space),
             precision: Some(precision),
@@ -627,9 +692,11 @@ fn main() {
             .f64_2_independent
             .max(peak_after.f64_2_independent),
     };
-    let mut w1_json = workload_json(&w1, &runs, &peak, threads);
-    w1_json["memory_fresh_process"] = memory_w1;
-    workloads.push(w1_json);
+    if !skip_w1 {
+        let mut w1_json = workload_json(&w1, &runs, &peak, threads);
+        w1_json["memory_fresh_process"] = memory_w1;
+        workloads.push(w1_json);
+    }
     drop(w1);
     if flag("--w2") {
         // A fresh-process memory probe of W2 is a whole extra W2 run: only on request.

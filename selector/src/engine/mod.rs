@@ -23,6 +23,7 @@
 //! - `cross`: the streamed target × panel GEMMs and the per-block gain reductions;
 //! - `gains`: per-step gains of `amf`, `vtl`, `uncertainty`, and what a pick changes;
 //! - `moment`: `vtl` through the target second moment when N > d;
+//! - `single`: `vtl` over one-row blocks, updated by rank one between greedy steps;
 //! - `sampling`: beyond the exact budget, a weighted task-stratified sample of the targets;
 //! - `scores`: block gains → task scores, ranking order and tie-breaks;
 //! - `greedy`: the greedy batch, and the `uniform` and `rebalance` policies;
@@ -51,6 +52,7 @@ mod profile;
 mod rng;
 mod sampling;
 mod scores;
+mod single;
 mod variances;
 
 use std::time::Instant;
@@ -113,6 +115,9 @@ pub fn rank_profiled(
             let per_target =
                 objective == Objective::Amf || (objective == Objective::Vtl && !p.vtl_moment);
             match sampling::sample_size(&p, tuning.exact_budget_flops, per_target) {
+                None if single::applies(&p, objective) => {
+                    single::greedy(&p, post, want_variances, &mut profile)?
+                }
                 None => greedy::greedy(&p, objective, post, want_variances, None, &mut profile)?,
                 Some(draws) => sampled(&p, objective, post, want_variances, draws, &mut profile)?,
             }
