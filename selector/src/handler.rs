@@ -59,6 +59,9 @@ pub fn answer_request(
     config: &HandlerConfig,
 ) -> Result<Answer, WireError> {
     let started = Instant::now();
+    // The previous request's faer kernels may have left the upper vector state dirty on this
+    // thread, which makes libm (exp, ln_1p) ~13x slower until cleared: see engine::cpu.
+    engine::cpu::clear_upper_state();
     let (limits, defaults) = (&config.limits, &config.defaults);
     let kind = request_kind(header).unwrap_or(RequestKind::Rank);
     let (mut answer, decode_us, compute_started) = match kind {

@@ -55,6 +55,9 @@ pub fn importance_weights(
     n_tasks: usize,
     temperature: f64,
 ) -> ImportanceWeights {
+    // libm's exp runs ~13x slower with the upper vector state left dirty by an earlier faer
+    // GEMM on this thread (e.g. the previous request's): see engine::cpu.
+    crate::engine::cpu::clear_upper_state();
     let m = pool.n_trajectories();
     let mut weights = vec![0.0; n_tasks * m];
     let mut ess = vec![0.0; n_tasks];

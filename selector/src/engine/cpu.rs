@@ -6,6 +6,9 @@
 //! measured here, a libm `ln_1p` went from ~10 ns to ~250 ns per call after one GEMM, which
 //! made the per-target log terms of `amf` cost as much as the GEMMs. Issuing `vzeroupper`
 //! after the GEMMs (through pulp's safe feature token, no `unsafe`) restores the fast path.
+//! libm's `exp` is hit as hard (`cargo bench --bench kernels -- libm`: 4096 calls 47 µs clean,
+//! 636 µs dirty), so the request handler, the pool's importance weights and the GP kernel
+//! features clear the state on entry too.
 
 use faer::traits::pulp::x86::V3;
 

@@ -31,8 +31,11 @@
 //! - `diagnostics`: per-task posterior variance of the targets;
 //! - `parallel`: chunked work over scoped threads, claimed dynamically, combined in order;
 //! - `cpu`: the vector-state fix-up after faer's GEMM kernels;
-//! - `profile`: per-phase time and flops ([`Profile`]).
+//! - `profile`: per-phase time and flops ([`Profile`]);
+//! - `bench`: hidden hooks for the criterion micro-benchmarks (not a stable API).
 
+#[doc(hidden)]
+pub mod bench;
 mod candidates;
 pub(crate) mod cpu;
 mod cross;

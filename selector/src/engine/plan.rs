@@ -38,13 +38,16 @@ pub struct Tuning {
     /// floating-point operations use f32 (below it, f64 costs under ~20 ms).
     pub f32_min_flops: f64,
     /// Budget of one panel of transformed candidates (d × columns), in bytes. Smaller panels
-    /// save memory and stream the targets once more per panel. The default (3 MiB, ~750
-    /// columns at d = 1024 in f32) keeps W1's working memory near 20% of the request; 1 MiB
-    /// saves ~4 MB more for ~10% more CPU time.
+    /// save memory and stream the targets once more per panel (the single-core GEMM rate is
+    /// the same at 256, 512 and 768 columns: `cargo bench --bench kernels`). The default
+    /// (3 MiB, ~750 columns at d = 1024 in f32) keeps W1's working memory at ~17% of the
+    /// request (with 128 transform columns); 1 MiB saves ~1.5 MB more for ~10% more CPU time.
     pub panel_bytes: usize,
-    /// Target rows per cross-product GEMM (per worker).
+    /// Target rows per cross-product GEMM (per worker); the target-variance pass uses half.
     pub target_chunk: usize,
-    /// Candidate columns per f64 staging buffer of the candidate transform (per worker).
+    /// Candidate columns per f64 staging buffer of the candidate transform (per worker):
+    /// 128 costs ~5% of the transform's single-core rate against 256 and saves d·128·8 bytes
+    /// per worker (2 MB on W1's two workers).
     pub transform_columns: usize,
     /// When `amf` (or per-target `vtl`) would need more than this many flops for its cross
     /// products (B·2·N·R·d), the target rows are sampled by weight, stratified by task, to fit
@@ -62,7 +65,7 @@ impl Default for Tuning {
             f32_min_flops: 2e9,
             panel_bytes: 3 << 20,
             target_chunk: 256,
-            transform_columns: 256,
+            transform_columns: 128,
             exact_budget_flops: None,
         }
     }

@@ -18,7 +18,9 @@ pub(crate) fn target_variances(
     workers: usize,
 ) -> Result<Vec<f64>, EngineError> {
     let (n, d) = (p.targets.rows, p.dim);
-    let chunk = super::cross::chunk_rows(p);
+    // Half the cross pass's chunk: the f64 staging (d × chunk per worker) is this pass's whole
+    // working memory, and the triangular solves run as fast on 128 columns as on 256.
+    let chunk = (super::cross::chunk_rows(p) / 2).max(16);
     let chunks = parallel::map_chunks(
         n,
         chunk,

@@ -155,6 +155,9 @@ pub fn pair_features_as<T: Copy + Default>(
     convert: impl Fn(f64) -> T,
 ) -> Result<PairFeaturesOf<T>, EngineError> {
     let started = Instant::now();
+    // Every kernel entry below calls libm's exp, ~13x slower with the upper vector state left
+    // dirty by an earlier faer GEMM on this thread: see engine::cpu.
+    crate::engine::cpu::clear_upper_state();
     let n_tasks = req.task_features.rows;
     let n_states = req.pool_states.rows;
     let n_cond = req.conditioning.map_or(0, |c| c.states.rows);

@@ -24,6 +24,7 @@ use crate::engine::dense::ColMat;
 use crate::engine::error::EngineError;
 
 /// Posterior in function space.
+#[derive(Clone)]
 pub(crate) struct FunctionSpace {
     dim: usize,
     noise: f64,

@@ -46,6 +46,7 @@ pub enum Space {
 }
 
 /// The posterior over the weights after some observed rows.
+#[derive(Clone)]
 pub(crate) enum Posterior {
     Weight(WeightSpace),
     Function(FunctionSpace),

@@ -24,6 +24,7 @@ use crate::engine::error::EngineError;
 const OBSERVE_CHUNK: usize = 256;
 
 /// Posterior in weight space.
+#[derive(Clone)]
 pub(crate) struct WeightSpace {
     dim: usize,
     noise: f64,
