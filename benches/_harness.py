@@ -76,6 +76,23 @@ def proc_status(pid: int) -> dict[str, int]:
     return out
 
 
+def cpu_seconds(pid: int) -> float:
+    """Return the CPU seconds (user + system, all threads) a process has used so far.
+
+    Parameters
+    ----------
+    pid : int
+        Process id.
+
+    Returns
+    -------
+    float
+        utime + stime of ``/proc/PID/stat`` in seconds.
+    """
+    rest = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(rest[11]) + int(rest[12])) / os.sysconf("SC_CLK_TCK")
+
+
 def reset_peak_rss(pid: int) -> bool:
     """Reset VmHWM of ``pid`` to its current resident set (Linux ``clear_refs`` 5).
 

@@ -196,15 +196,18 @@ def service_request(client: Any, selector: h.Selector, shape: dict[str, int]) ->
         payload = req.payload_bytes
         reset = h.reset_peak_rss(selector.pid)
         before = h.proc_status(selector.pid)
+        cpu0 = h.cpu_seconds(selector.pid)
         with h.AnonSampler(selector.pid) as sampler:
             started = time.perf_counter()
             ranking = req.send(objective="amf", batch_size=shape["batch"], n_tasks=shape["tasks"])
             seconds = time.perf_counter() - started
+        cpu = h.cpu_seconds(selector.pid) - cpu0
         after = h.proc_status(selector.pid)
     shm_growth = max(0, after.get("RssShmem", 0) - before.get("RssShmem", 0))
     extra = after["VmHWM"] - before["VmRSS"] - shm_growth if reset else None
     return dict(
         seconds=seconds,
+        selector_cpu_seconds=cpu,
         timings=dict(ranking.timings),
         picks=[int(p) for p in ranking.picks],
         scores={int(t): float(s) for t, s in zip(ranking.tasks, ranking.scores, strict=True)},
@@ -288,7 +291,8 @@ def main() -> None:
                     requests.append(res)
                     t = res["timings"]
                     note(
-                        f"service {res['seconds']:.3f} s (decode {t.get('decode', 0):.3f}, "
+                        f"service {res['seconds']:.3f} s, {res['selector_cpu_seconds']:.2f} "
+                        f"selector CPU-s (decode {t.get('decode', 0):.3f}, "
                         f"compute {t.get('compute', 0):.3f}, encode {t.get('encode', 0):.4f}); "
                         f"extra memory {res['memory']['extra_fraction']:.1%} of the request"
                     )
@@ -375,8 +379,10 @@ def print_tables(doc: dict[str, Any]) -> None:
     runs = ", ".join(f"{r['seconds']:.3f}" for r in svc["requests"])
     print(
         f"| end to end (send -> ranking) | {svc['median_seconds']:.3f} | {runs} "
-        f"| {svc['ratio_to_bound']:.2f} |"
+        f"| {svc['ratio_to_bound']:.2f} (best {svc['best_ratio_to_bound']:.2f}) |"
     )
+    cpus = ", ".join(f"{r['selector_cpu_seconds']:.2f}" for r in svc["requests"])
+    print(f"| selector CPU-seconds per request | | {cpus} | |")
     for key, label in (
         ("decode", "selector: validation (decode)"),
         ("compute", "selector: engine (compute)"),
@@ -390,8 +396,10 @@ def print_tables(doc: dict[str, Any]) -> None:
         w = eng["workloads"][0]
         run = w["runs"][0]
         pf32, pf64 = b["peak_f32_gflops"], b["peak_f64_gflops"]
+        runs = ", ".join(f"{x:.3f}" for x in run["seconds"])
+        cpus = ", ".join(f"{x:.2f}" for x in run["cpu_seconds"])
         print(
-            f"\nEngine alone (w1_bench, best of {len(run['seconds'])}): "
+            f"\nEngine alone (w1_bench; runs {runs} s, CPU-s {cpus}): best "
             f"{run['best_seconds']:.3f} s = {run['best_seconds'] / b['seconds']:.2f} x bound\n"
         )
         print("| phase | seconds | GFLOP | GFLOP/s | % of f32 peak | % of f64 peak |")
