@@ -46,8 +46,8 @@ pub struct Tuning {
     /// Target rows per cross-product GEMM (per worker); the target-variance pass uses half.
     pub target_chunk: usize,
     /// Candidate columns per f64 staging buffer of the candidate transform (per worker):
-    /// 128 costs ~5% of the transform's single-core rate against 256 and saves d·128·8 bytes
-    /// per worker (2 MB on W1's two workers).
+    /// 128 and 256 run at the same single-core rate within the noise of the bench (±5%), and
+    /// 128 saves d·128·8 bytes per worker (2 MB on W1's two workers).
     pub transform_columns: usize,
     /// When `amf` (or per-target `vtl`) would need more than this many flops for its cross
     /// products (B·2·N·R·d), the target rows are sampled by weight, stratified by task, to fit
