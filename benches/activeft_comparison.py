@@ -26,7 +26,8 @@ faiss-cpu: ``benches/requirements-activeft.txt``), the selector through the real
 shared memory and written in place). activeft's time is its ``ActiveDataLoader.next`` call
 (its data already in torch tensors); the selector's is client send to ranking received.
 
-Not part of CI (activeft takes ~16 s and ~2.7 GB per selection). Run::
+Not part of CI (activeft takes 11-17 s and ~2.4 GiB per selection here; its environment is
+~5.5 GB). Run::
 
     python3.12 -m venv /work/venv-activeft
     /work/venv-activeft/bin/pip install -r benches/requirements-activeft.txt

@@ -27,7 +27,7 @@ Run (W1, ~2-3 minutes on 2 cores; prebuilt binaries)::
     cargo build --release -p amf-selector --bin amf-selector --example w1_bench
     env -u OPENBLAS_CORETYPE -u OPENBLAS_L2_SIZE .venv/bin/python benches/e2e.py
 
-W2 on a quiet machine, pinned to two cores (~15-25 minutes; no numpy)::
+W2 on a quiet machine, pinned to two cores (~8-12 minutes; no numpy; ~2.5 GB of /dev/shm)::
 
     taskset -c 0,1 .venv/bin/python benches/e2e.py --workload w2 --repeats 1
 
