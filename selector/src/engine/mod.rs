@@ -23,6 +23,7 @@
 //! - `cross`: the streamed target × panel GEMMs and the per-block gain reductions;
 //! - `gains`: per-step gains of `amf`, `vtl`, `uncertainty`, and what a pick changes;
 //! - `moment`: `vtl` through the target second moment when N > d;
+//! - `single`: `vtl` over one-row blocks, updated by rank one between greedy steps;
 //! - `sampling`: beyond the exact budget, a weighted task-stratified sample of the targets;
 //! - `scores`: block gains → task scores, ranking order and tie-breaks;
 //! - `greedy`: the greedy batch, and the `uniform` and `rebalance` policies;
@@ -30,8 +31,11 @@
 //! - `diagnostics`: per-task posterior variance of the targets;
 //! - `parallel`: chunked work over scoped threads, claimed dynamically, combined in order;
 //! - `cpu`: the vector-state fix-up after faer's GEMM kernels;
-//! - `profile`: per-phase time and flops ([`Profile`]).
+//! - `profile`: per-phase time and flops ([`Profile`]);
+//! - `bench`: hidden hooks for the criterion micro-benchmarks (not a stable API).
 
+#[doc(hidden)]
+pub mod bench;
 mod candidates;
 pub(crate) mod cpu;
 mod cross;
@@ -52,6 +56,7 @@ mod rng;
 mod sampling;
 mod scores;
 mod session;
+mod single;
 mod variances;
 
 use std::time::Instant;
@@ -168,6 +173,9 @@ fn rank_from(
             let per_target =
                 objective == Objective::Amf || (objective == Objective::Vtl && !p.vtl_moment);
             match sampling::sample_size(&p, tuning.exact_budget_flops, per_target) {
+                None if single::applies(&p, objective) => {
+                    single::greedy(&p, post, want_variances, &mut profile)?
+                }
                 None => greedy::greedy(&p, objective, post, want_variances, None, &mut profile)?,
                 Some(draws) => sampled(&p, objective, post, want_variances, draws, &mut profile)?,
             }

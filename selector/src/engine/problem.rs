@@ -53,7 +53,6 @@ pub(crate) struct Problem<'a> {
 }
 
 impl<'a> Problem<'a> {
-    #[cfg(test)]
     pub(crate) fn new(
         req: &RankRequestView<'a>,
         opts: &EngineOptions,
