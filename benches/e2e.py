@@ -37,6 +37,7 @@ Writes benches/results/e2e_<workload>.json and prints Markdown tables.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import statistics
@@ -164,7 +165,9 @@ def fill_request(loan: Any, shape: dict[str, int], seed: int = 1) -> None:
     loan.target_tasks[:] = np.arange(shape["targets"], dtype=np.uint32) % shape["tasks"]
 
 
-def service_request(client: Any, selector: h.Selector, shape: dict[str, int]) -> dict[str, Any]:
+def service_request(
+    client: Any, selector: h.Selector, shape: dict[str, int], *, sample_memory: bool
+) -> dict[str, Any]:
     """Loan, fill, send one request; time it and watch the selector's memory.
 
     Parameters
@@ -175,6 +178,10 @@ def service_request(client: Any, selector: h.Selector, shape: dict[str, int]) ->
         The selector process (its memory is read from /proc).
     shape : dict
         Workload shape.
+    sample_memory : bool
+        Also sample the selector's anonymous memory every 2 ms during the request (for the
+        first request of a fresh selector only: the sampling thread takes CPU time from the
+        selector on a 2-core machine, so timed requests run without it).
 
     Returns
     -------
@@ -197,7 +204,8 @@ def service_request(client: Any, selector: h.Selector, shape: dict[str, int]) ->
         reset = h.reset_peak_rss(selector.pid)
         before = h.proc_status(selector.pid)
         cpu0 = h.cpu_seconds(selector.pid)
-        with h.AnonSampler(selector.pid) as sampler:
+        sampler = h.AnonSampler(selector.pid) if sample_memory else contextlib.nullcontext()
+        with sampler:
             started = time.perf_counter()
             ranking = req.send(objective="amf", batch_size=shape["batch"], n_tasks=shape["tasks"])
             seconds = time.perf_counter() - started
@@ -218,9 +226,16 @@ def service_request(client: Any, selector: h.Selector, shape: dict[str, int]) ->
             shm_growth_bytes=shm_growth,
             extra_bytes=extra,
             extra_fraction=None if extra is None else extra / payload,
-            anon_growth_peak_bytes=max(0, sampler.peak - before.get("RssAnon", 0)),
-            anon_growth_peak_fraction=max(0, sampler.peak - before.get("RssAnon", 0)) / payload,
-            anon_samples=sampler.samples,
+            **(
+                dict(
+                    anon_growth_peak_bytes=max(0, sampler.peak - before.get("RssAnon", 0)),
+                    anon_growth_peak_fraction=max(0, sampler.peak - before.get("RssAnon", 0))
+                    / payload,
+                    anon_samples=sampler.samples,
+                )
+                if isinstance(sampler, h.AnonSampler)
+                else {}
+            ),
         ),
     )
 
@@ -229,7 +244,12 @@ def main() -> None:
     """Run the whole comparison, print the tables and write the JSON."""
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--workload", choices=sorted(SHAPES), default="w1")
-    ap.add_argument("--repeats", type=int, default=3, help="service requests (and numpy runs)")
+    ap.add_argument(
+        "--repeats",
+        type=int,
+        default=3,
+        help="timed service requests (and numpy runs), after one memory-sampled first request",
+    )
     ap.add_argument("--engine-repeats", type=int, default=3, help="w1_bench repeats (W1)")
     ap.add_argument("--no-engine", action="store_true", help="skip the engine-only benchmark")
     ap.add_argument(
@@ -285,8 +305,10 @@ def main() -> None:
             with amf_selector.Client(
                 selector.instance, timeout=3600.0, max_request_bytes=req_bytes + (1 << 20)
             ) as client:
-                for rep in range(args.repeats):
-                    res = service_request(client, selector, shape)
+                # The first request of the fresh selector gives the memory figure; it is
+                # sampled, so it is left out of the timing statistics.
+                for rep in range(args.repeats + 1):
+                    res = service_request(client, selector, shape, sample_memory=rep == 0)
                     res["fresh_process"] = rep == 0
                     requests.append(res)
                     t = res["timings"]
@@ -296,7 +318,7 @@ def main() -> None:
                         f"compute {t.get('compute', 0):.3f}, encode {t.get('encode', 0):.4f}); "
                         f"extra memory {res['memory']['extra_fraction']:.1%} of the request"
                     )
-                    if np_req is not None:
+                    if np_req is not None and rep > 0:
                         ref = nb.rank_numpy(np_req, shape["tasks"], shape["batch"])
                         numpy_runs.append(ref)
                         note(f"numpy {ref['seconds']:.3f} s, picks {ref['picks']}")
@@ -304,10 +326,11 @@ def main() -> None:
         peak_after = measure_peak(args.bench_binary)
     peak_best = {k: max(peak[k], peak_after[k]) for k in peak}
     b = bound(shape, peak_best)
-    med = statistics.median(r["seconds"] for r in requests)
-    med_decode = statistics.median(r["timings"].get("decode", 0.0) for r in requests)
-    med_compute = statistics.median(r["timings"].get("compute", 0.0) for r in requests)
-    med_encode = statistics.median(r["timings"].get("encode", 0.0) for r in requests)
+    timed = requests[1:]
+    med = statistics.median(r["seconds"] for r in timed)
+    med_decode = statistics.median(r["timings"].get("decode", 0.0) for r in timed)
+    med_compute = statistics.median(r["timings"].get("compute", 0.0) for r in timed)
+    med_encode = statistics.median(r["timings"].get("encode", 0.0) for r in timed)
     fresh = requests[0]["memory"]
     doc: dict[str, Any] = dict(
         benchmark=f"e2e_{args.workload}",
@@ -328,7 +351,7 @@ def main() -> None:
             median_encode_seconds=med_encode,
             median_transport_seconds=med - med_decode - med_compute - med_encode,
             ratio_to_bound=med / b["seconds"],
-            best_ratio_to_bound=min(r["seconds"] for r in requests) / b["seconds"],
+            best_ratio_to_bound=min(r["seconds"] for r in timed) / b["seconds"],
         ),
         memory_fresh_selector=fresh,
         engine=engine,
@@ -376,12 +399,14 @@ def print_tables(doc: dict[str, Any]) -> None:
     )
     print("| | median (s) | runs (s) | x bound |")
     print("|---|---:|---|---:|")
-    runs = ", ".join(f"{r['seconds']:.3f}" for r in svc["requests"])
+    first, *rest = svc["requests"]
+    runs = ", ".join(f"{r['seconds']:.3f}" for r in rest)
     print(
-        f"| end to end (send -> ranking) | {svc['median_seconds']:.3f} | {runs} "
+        f"| end to end (send -> ranking; first request of the fresh selector, memory-sampled "
+        f"and not counted: {first['seconds']:.3f}) | {svc['median_seconds']:.3f} | {runs} "
         f"| {svc['ratio_to_bound']:.2f} (best {svc['best_ratio_to_bound']:.2f}) |"
     )
-    cpus = ", ".join(f"{r['selector_cpu_seconds']:.2f}" for r in svc["requests"])
+    cpus = ", ".join(f"{r['selector_cpu_seconds']:.2f}" for r in rest)
     print(f"| selector CPU-seconds per request | | {cpus} | |")
     for key, label in (
         ("decode", "selector: validation (decode)"),
