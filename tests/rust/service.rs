@@ -1,107 +1,30 @@
 //! Multi-process tests: the real `amf-selector serve` binary and Rust clients in this process,
 //! talking over iceoryx2 shared memory.
 
-use std::io::{BufRead, BufReader};
-use std::process::{Child, Command, Stdio};
+mod support;
+
+use std::process::Command;
 use std::time::{Duration, Instant};
 
 use amf_bridge::client::{Client, ClientError, ClientOptions};
-use amf_bridge::request::{OwnedMatrix, RankRequest, RequestParams};
+use amf_bridge::request::RankRequest;
 use amf_bridge::view::Objective;
 use amf_bridge::wire::{ErrorCode, FieldId, PROTOCOL_VERSION};
 use amf_selector::engine::EngineOptions;
 use amf_selector::handler::{rank_request, HandlerConfig};
-use nix::sys::signal::{kill, Signal};
-use nix::unistd::Pid;
+use nix::sys::signal::Signal;
+use support::{unique, Selector};
 
-/// A selector process that is killed when dropped.
-struct Selector {
-    child: Child,
-    instance: String,
+fn start(instance: &str) -> Selector {
+    Selector::start(instance, None, &[])
 }
 
-impl Selector {
-    fn start(instance: &str) -> Self {
-        let mut child = Command::new(env!("CARGO_BIN_EXE_amf-selector"))
-            .args(["serve", "--instance", instance])
-            .stdout(Stdio::piped())
-            .stderr(Stdio::null())
-            .spawn()
-            .expect("start amf-selector");
-        let stdout = child.stdout.take().unwrap();
-        let mut line = String::new();
-        BufReader::new(stdout)
-            .read_line(&mut line)
-            .expect("read ready line");
-        assert!(
-            line.starts_with("ready"),
-            "selector did not become ready: {line:?}"
-        );
-        Self {
-            child,
-            instance: instance.to_string(),
-        }
-    }
-
-    fn signal(&self, signal: Signal) {
-        kill(Pid::from_raw(self.child.id() as i32), signal).unwrap();
-    }
-
-    fn wait(&mut self, timeout: Duration) -> Option<std::process::ExitStatus> {
-        let start = Instant::now();
-        while start.elapsed() < timeout {
-            if let Some(status) = self.child.try_wait().unwrap() {
-                return Some(status);
-            }
-            std::thread::sleep(Duration::from_millis(20));
-        }
-        None
-    }
-}
-
-impl Drop for Selector {
-    fn drop(&mut self) {
-        let _ = self.child.kill();
-        let _ = self.child.wait();
-    }
-}
-
-fn unique(name: &str) -> String {
-    format!("rs-{name}-{}", std::process::id())
-}
-
-/// A small deterministic pseudo-random request (xorshift; no dependency).
+/// The request of `support::request` with 200 targets of d = 16, B = 3 and seed 0.
 fn request(seed: u64, objective: Objective) -> RankRequest {
-    let mut state = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
-    let mut next = || {
-        state ^= state << 13;
-        state ^= state >> 7;
-        state ^= state << 17;
-        ((state >> 11) as f64 / (1u64 << 53) as f64) as f32 * 2.0 - 1.0
-    };
-    let (d, n, n_tasks, blocks_per_task, rows_per_block) = (16, 200, 5, 3, 4);
-    let k = n_tasks * blocks_per_task;
-    let r = k * rows_per_block;
-    RankRequest {
-        conditioning: Some(OwnedMatrix::new(
-            (0..10 * d).map(|_| next()).collect(),
-            10,
-            d,
-        )),
-        targets: OwnedMatrix::new((0..n * d).map(|_| next()).collect(), n, d),
-        target_weights: None,
-        target_tasks: Some((0..n as u32).map(|i| i % n_tasks as u32).collect()),
-        candidates: OwnedMatrix::new((0..r * d).map(|_| next()).collect(), r, d),
-        candidate_block: (0..r as u32).map(|i| i / rows_per_block as u32).collect(),
-        block_task: (0..k as u32).map(|b| b / blocks_per_task as u32).collect(),
-        block_weight: Some((0..k).map(|_| next().abs() + 0.1).collect()),
-        task_counts: Some(vec![0, 2, 1, 0, 5]),
-        params: RequestParams {
-            objective,
-            batch_size: 3,
-            ..RequestParams::default()
-        },
-    }
+    let mut r = support::request(seed, 200, 16, objective);
+    r.params.batch_size = 3;
+    r.params.seed = 0;
+    r
 }
 
 fn options() -> ClientOptions {
@@ -124,7 +47,7 @@ fn in_process(request: &RankRequest) -> amf_bridge::outcome::RankOutcome {
 
 #[test]
 fn served_answers_equal_in_process_answers_bit_for_bit() {
-    let selector = Selector::start(&unique("roundtrip"));
+    let selector = start(&unique("roundtrip"));
     let mut client = Client::connect(&selector.instance, options()).unwrap();
     for (seed, objective) in Objective::ALL.iter().enumerate() {
         let request = request(seed as u64, *objective);
@@ -142,7 +65,7 @@ fn served_answers_equal_in_process_answers_bit_for_bit() {
 
 #[test]
 fn bad_input_is_answered_with_the_field_and_the_next_request_succeeds() {
-    let selector = Selector::start(&unique("badinput"));
+    let selector = start(&unique("badinput"));
     let mut client = Client::connect(&selector.instance, options()).unwrap();
 
     let mut bad = request(1, Objective::Amf);
@@ -179,7 +102,7 @@ fn bad_input_is_answered_with_the_field_and_the_next_request_succeeds() {
 
 #[test]
 fn several_clients_at_once_each_get_their_own_answers() {
-    let selector = Selector::start(&unique("concurrent"));
+    let selector = start(&unique("concurrent"));
     let handles: Vec<_> = (0..4)
         .map(|c| {
             let instance = selector.instance.clone();
@@ -218,18 +141,22 @@ fn connecting_without_a_selector_fails_fast_with_advice() {
 #[test]
 fn sigterm_stops_cleanly_and_a_killed_selector_can_be_replaced() {
     let instance = unique("lifecycle");
-    let mut selector = Selector::start(&instance);
-    selector.signal(Signal::SIGTERM);
+    let mut selector = start(&instance);
+    selector.proc.signal(Signal::SIGTERM);
     let status = selector
-        .wait(Duration::from_secs(10))
+        .proc
+        .wait_exit(Duration::from_secs(10))
         .expect("selector ignored SIGTERM");
     assert!(status.success(), "exit status {status:?}");
 
-    let mut selector = Selector::start(&instance);
-    selector.signal(Signal::SIGKILL);
-    selector.wait(Duration::from_secs(10)).expect("SIGKILL");
+    let mut selector = start(&instance);
+    selector.proc.signal(Signal::SIGKILL);
+    selector
+        .proc
+        .wait_exit(Duration::from_secs(10))
+        .expect("SIGKILL");
     // A restart cleans the dead selector's resources and serves again.
-    let selector = Selector::start(&instance);
+    let selector = start(&instance);
     let mut client = Client::connect(&selector.instance, options()).unwrap();
     let request = request(9, Objective::Vtl);
     assert_eq!(
@@ -241,8 +168,8 @@ fn sigterm_stops_cleanly_and_a_killed_selector_can_be_replaced() {
 #[test]
 fn a_second_selector_on_the_same_instance_is_refused() {
     let instance = unique("twice");
-    let _first = Selector::start(&instance);
-    let output = Command::new(env!("CARGO_BIN_EXE_amf-selector"))
+    let _first = start(&instance);
+    let output = Command::new(support::selector_bin())
         .args(["serve", "--instance", &instance])
         .output()
         .unwrap();
@@ -254,12 +181,13 @@ fn a_second_selector_on_the_same_instance_is_refused() {
 #[test]
 fn a_sigterm_followed_by_sigcont_while_stopped_still_stops_the_selector() {
     // iceoryx2 remembers only the last signal; the selector keeps its own termination flag.
-    let mut selector = Selector::start(&unique("termcont"));
-    selector.signal(Signal::SIGSTOP);
-    selector.signal(Signal::SIGTERM);
-    selector.signal(Signal::SIGCONT);
+    let mut selector = start(&unique("termcont"));
+    selector.proc.signal(Signal::SIGSTOP);
+    selector.proc.signal(Signal::SIGTERM);
+    selector.proc.signal(Signal::SIGCONT);
     let status = selector
-        .wait(Duration::from_secs(10))
+        .proc
+        .wait_exit(Duration::from_secs(10))
         .expect("selector missed the SIGTERM");
     assert!(status.success(), "exit status {status:?}");
 }
