@@ -286,16 +286,10 @@ pub(crate) fn initial_variances(
 mod tests {
     use super::*;
     use crate::engine::plan::Tuning;
-    use crate::engine::rng::SplitMix64;
     use crate::engine::EngineOptions;
     use amf_bridge::view::{MatrixView, RankParams, RankRequestView};
 
-    fn random(n: usize, seed: u64) -> Vec<f32> {
-        let mut r = SplitMix64::new(seed);
-        (0..n)
-            .map(|_| (r.next_u64() >> 11) as f32 / (1u64 << 53) as f32 - 0.5)
-            .collect()
-    }
+    use crate::engine::rng::test_uniforms as random;
 
     /// The moment route and the per-target route of `vtl` are the same sum, reordered.
     #[test]

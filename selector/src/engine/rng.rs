@@ -30,6 +30,15 @@ impl SplitMix64 {
     }
 }
 
+/// `n` test values in [−0.5, 0.5) from seed `seed` (the unit tests' random embeddings).
+#[cfg(test)]
+pub(crate) fn test_uniforms(n: usize, seed: u64) -> Vec<f32> {
+    let mut r = SplitMix64::new(seed);
+    (0..n)
+        .map(|_| (r.next_u64() >> 11) as f32 / (1u64 << 53) as f32 - 0.5)
+        .collect()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

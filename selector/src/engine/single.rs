@@ -424,16 +424,10 @@ mod tests {
     use crate::engine::greedy;
     use crate::engine::plan::Tuning;
     use crate::engine::posterior::Space;
-    use crate::engine::rng::SplitMix64;
     use crate::engine::EngineOptions;
     use amf_bridge::view::{MatrixView, RankParams, RankRequestView};
 
-    fn random(n: usize, seed: u64) -> Vec<f32> {
-        let mut r = SplitMix64::new(seed);
-        (0..n)
-            .map(|_| (r.next_u64() >> 11) as f32 / (1u64 << 53) as f32 - 0.5)
-            .collect()
-    }
+    use crate::engine::rng::test_uniforms as random;
 
     /// The incremental path and the general greedy agree on scores and picks, in both
     /// representations, with and without conditioning rows, several blocks per task and
