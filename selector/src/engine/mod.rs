@@ -224,12 +224,12 @@ fn rank_from(
 
 /// What the response says of a sampled ranking: the standard errors in ranking order.
 fn sampling_summary(report: &SamplingReport, ranking: &[RankedTask]) -> SamplingSummary {
+    // `report.scores` is in ascending task id: a binary search keeps this O(T log T).
     let stderr_of = |task: u32| {
         report
             .scores
-            .iter()
-            .find(|e| e.task == task)
-            .map_or(0.0, |e| e.stderr)
+            .binary_search_by_key(&task, |e| e.task)
+            .map_or(0.0, |i| report.scores[i].stderr)
     };
     SamplingSummary {
         sampled_targets: report.sampled_targets as u64,
