@@ -7,11 +7,11 @@ use amf_bridge::view::{MatrixView, Objective, RankParams, RankRequestView};
 use super::candidates::{self, Panel};
 use super::cross::{self, TargetGain};
 use super::error::EngineError;
+use super::options::EngineOptions;
 use super::plan::Tuning;
 use super::posterior::Posterior;
 use super::problem::Problem;
 use super::variances;
-use super::EngineOptions;
 
 /// Owned synthetic request data (i.i.d. uniform(−0.5, 0.5) embeddings, SplitMix64).
 pub struct Data {

@@ -285,8 +285,8 @@ pub(crate) fn initial_variances(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::engine::options::EngineOptions;
     use crate::engine::plan::Tuning;
-    use crate::engine::EngineOptions;
     use amf_bridge::view::{MatrixView, RankParams, RankRequestView};
 
     use crate::engine::rng::test_uniforms as random;

@@ -11,6 +11,8 @@
 //! matrix is ever formed.
 //!
 //! Modules, one job each:
+//! - `options`: [`EngineOptions`], how the engine may use the machine (threads, exact
+//!   budget);
 //! - `problem`: the request prepared for computation (block ranges, ω, scale, parallelism,
 //!   plan);
 //! - `plan`: cost model (weight vs function space), precision, panels; [`Tuning`];
@@ -47,6 +49,7 @@ mod gains;
 mod greedy;
 mod kernel;
 mod moment;
+mod options;
 mod parallel;
 mod plan;
 mod posterior;
@@ -65,6 +68,7 @@ use amf_bridge::outcome::{ComputeMode, RankOutcome, RankedTask, SamplingSummary,
 use amf_bridge::view::{MatrixView, Objective, RankRequestView};
 
 pub use error::{EngineError, EngineErrorKind};
+pub use options::EngineOptions;
 pub use plan::{Precision, Tuning};
 pub use posterior::Space;
 pub use profile::{PhaseStat, Phases, Profile, SamplingReport, TaskEstimate};
@@ -72,36 +76,6 @@ pub use session::{kappa_of, SessionPosterior};
 
 use posterior::Posterior;
 use problem::Problem;
-
-/// How the engine may use the machine.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct EngineOptions {
-    /// Worker threads for the chunked target passes and the large factorisations (≥ 1; 0 is
-    /// read as 1).
-    pub threads: usize,
-    /// Floating-point operations beyond which the per-target objectives sample the target
-    /// rows instead of visiting all of them (see `sampling`); `None` is always exact.
-    pub exact_budget_flops: Option<f64>,
-}
-
-impl EngineOptions {
-    /// The default [`Tuning`] with these options' exact budget.
-    fn tuning(&self) -> Tuning {
-        Tuning {
-            exact_budget_flops: self.exact_budget_flops,
-            ..Tuning::default()
-        }
-    }
-}
-
-impl Default for EngineOptions {
-    fn default() -> Self {
-        Self {
-            threads: 2,
-            exact_budget_flops: None,
-        }
-    }
-}
 
 /// Ranks the tasks of a validated request and chooses its batch (DESIGN.md §3).
 ///

@@ -54,7 +54,7 @@ pub struct Tuning {
     /// it (see [`super::sampling`]); `None` (the default) is always exact. The outcome then
     /// has mode `Sampled` and a `SamplingSummary`; the profile has the full
     /// [`super::profile::SamplingReport`]. The service sets it from `engine.exact_budget_gflop`
-    /// through [`super::EngineOptions`].
+    /// through [`super::options::EngineOptions`].
     pub exact_budget_flops: Option<f64>,
 }
 

@@ -13,9 +13,9 @@ use faer::Par;
 
 use super::error::EngineError;
 use super::kernel;
+use super::options::EngineOptions;
 use super::plan::{self, Precision, Sizes, Tuning};
 use super::posterior::Space;
-use super::EngineOptions;
 
 /// A request prepared for computation.
 pub(crate) struct Problem<'a> {

@@ -20,8 +20,8 @@ use faer::Par;
 
 use super::error::EngineError;
 use super::kernel;
+use super::options::EngineOptions;
 use super::posterior::{Posterior, Space};
-use super::EngineOptions;
 
 /// The posterior a session owns between requests.
 #[derive(Clone)]

@@ -422,9 +422,9 @@ pub(crate) fn greedy(
 mod tests {
     use super::*;
     use crate::engine::greedy;
+    use crate::engine::options::EngineOptions;
     use crate::engine::plan::Tuning;
     use crate::engine::posterior::Space;
-    use crate::engine::EngineOptions;
     use amf_bridge::view::{MatrixView, RankParams, RankRequestView};
 
     use crate::engine::rng::test_uniforms as random;
