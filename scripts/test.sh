@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # The whole test suite, as CI runs it: set-up, Rust lints, Rust unit and multi-process tests, and
-# pytest (which includes the ruff lint and format checks of all Python code), and a bounded fuzz run.
+# pytest (which includes the ruff lint and format checks of all Python code) in .venv and, for the
+# PyTorch producer, in .venv-torch, and a bounded fuzz run.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh
@@ -14,6 +15,12 @@ echo "==> cargo test (release)"
 cargo test --release --workspace
 echo "==> pytest"
 AMF_SELECTOR_BIN="$PWD/target/release/amf-selector" .venv/bin/python -m pytest tests/python -q
+if [ -x .venv-torch/bin/python ]; then
+  echo "==> pytest tests/torch (.venv-torch: torch, LeRobot, Metaworld)"
+  AMF_SELECTOR_BIN="$PWD/target/release/amf-selector" .venv-torch/bin/python -m pytest tests/torch -q
+else
+  echo "==> skipping tests/torch: no .venv-torch (scripts/setup.sh makes it with Python >= 3.12)"
+fi
 # A bounded fuzz run of the wire decoders (zero crashes to pass); ~7 min from a clean clone, most
 # of it building cargo-fuzz and the instrumented targets. AMF_FUZZ_SECONDS=0 skips it.
 if [[ "${AMF_FUZZ_SECONDS:-20}" != 0 ]]; then
