@@ -5,7 +5,8 @@
 # and prints the AUC table. Extra arguments go to the demo (e.g. --full, --seeds 10, --help).
 set -euo pipefail
 cd "$(dirname "$0")/.."
-bash scripts/setup.sh
+# The integrator demo needs no torch: skip .venv-torch's ~5 GB unless asked for.
+AMF_SETUP_TORCH="${AMF_SETUP_TORCH:-0}" bash scripts/setup.sh
 
 export AMF_SELECTOR_BIN="$PWD/target/release/amf-selector"
 exec .venv/bin/python -m amf_selector.demo.integrator --out results/integrator "$@"

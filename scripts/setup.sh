@@ -54,8 +54,10 @@ fi
 
 # The torch environment: ~5 GB and ~5 min from the network the first time (torch with its CUDA
 # wheels: PyPI has no CPU-only torch), seconds afterwards: pip runs again only when the pins or
-# the package metadata change (a stamp of their hash in .venv-torch).
-if torch_py=$(pick_python 12 2>/dev/null); then
+# the package metadata change (a stamp of their hash in .venv-torch). AMF_SETUP_TORCH=0 skips it.
+if [ "${AMF_SETUP_TORCH:-1}" = 0 ]; then
+  echo "==> AMF_SETUP_TORCH=0: skipping .venv-torch"
+elif torch_py=$(pick_python 12 2>/dev/null); then
   if [ ! -x .venv-torch/bin/python ]; then
     step "creating .venv-torch with $torch_py ($("$torch_py" --version))"
     "$torch_py" -m venv .venv-torch

@@ -326,6 +326,14 @@ def test_keyword_inputs_and_grad_mode_are_left_alone():
     assert all(p.grad is None for p in model.parameters())
 
 
+def test_works_under_inference_mode():
+    model, obs = gaussian_mlp(), _obs()
+    ref = Embedder(model, "4", label="demo")(obs, actions=_actions((N, A)))
+    with torch.inference_mode():
+        got = Embedder(model, "4", label="demo")(obs.clone(), actions=_actions((N, A)))
+    torch.testing.assert_close(got, ref)
+
+
 def test_noise_is_a_function_of_seed_row_and_element():
     full = row_noise(3, torch.arange(1000), (4,))
     some = row_noise(3, torch.tensor([999, 0, 500]), (4,))

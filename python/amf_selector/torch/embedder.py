@@ -25,6 +25,8 @@ order, each flattened row-major; for ``nn.Linear`` that is ``weight`` (``[out, i
 from __future__ import annotations
 
 from collections.abc import Callable
+from dataclasses import dataclass
+from functools import partial
 from typing import Any, Literal
 
 import numpy as np
@@ -241,9 +243,9 @@ class Embedder:
         if batch.n == 0:
             return torch.empty(0, self._dim_of_empty(), device=self.device)
         if batch.n <= self.chunk_rows:
-            return batch.compute(0, batch.n)  # one chunk: no gathering copy
+            return self._checked_chunk(batch, 0, batch.n)  # one chunk: no gathering copy
         sink = TensorCopy(batch.n, self.device)
-        write_chunks(batch.compute, batch.n, self.chunk_rows, sink)
+        write_chunks(partial(self._checked_chunk, batch), batch.n, self.chunk_rows, sink)
         assert sink.result is not None
         return sink.result
 
@@ -292,7 +294,8 @@ class Embedder:
         check_out(out, batch.n, known)
         if batch.n == 0:
             return out
-        write_chunks(batch.compute, batch.n, self.chunk_rows, copy or HostCopy(out))
+        compute = partial(self._checked_chunk, batch)
+        write_chunks(compute, batch.n, self.chunk_rows, copy or HostCopy(out))
         return out
 
     # ------------------------------------------------------------------------------------------
@@ -307,7 +310,7 @@ class Embedder:
         loss_inputs: dict[str, Any] | None,
         seed: int | None,
         row_offset: int,
-    ) -> _Batch:
+    ) -> _Rows:
         """Validate everything about one call before anything is computed."""
         is_callable = isinstance(self.loss, CallableLoss)
         if self.embedding != "features":
@@ -338,54 +341,50 @@ class Embedder:
         check_device(trees, self.device)
         if row_offset + n > 2**32:
             raise ValueError(f"row_offset + rows must be <= 2**32; got {row_offset} + {n}")
-        return _Batch(
-            self, inputs, kw_inputs, actions, mask, loss_inputs or {}, seed, row_offset, n
-        )
+        return _Rows(inputs, kw_inputs, actions, mask, loss_inputs or {}, seed, row_offset, n)
 
     def _dim_of_empty(self) -> int:
         if self.embedding == "loss_gradient":
             return self.n_parameters
         raise ValueError(f"cannot tell the width of {self.embedding!r} embeddings of 0 rows")
 
-    def _embed(
-        self,
-        inputs: tuple[Any, ...],
-        kw_inputs: dict[str, Any],
-        actions: torch.Tensor | None,
-        mask: torch.Tensor | None,
-        loss_inputs: dict[str, Any],
-        seed: int | None,
-        first_row: int,
-        n: int,
-    ) -> torch.Tensor:
-        """Embeddings of one chunk of ``n`` rows, float32 (not yet checked for finiteness)."""
+    def _checked_chunk(self, batch: _Rows, start: int, stop: int) -> torch.Tensor:
+        """Return the embeddings of rows ``[start, stop)`` of a batch, checked finite."""
+        rows = self._embed(batch.chunk(start, stop))
+        # One reduction pass: a row holding NaN or inf has a non-finite sum. Only then (or on
+        # an overflowing sum of finite values) pay for the exact element-wise test.
+        if not bool(torch.isfinite(rows.sum(dim=1)).all()):
+            finite = torch.isfinite(rows).all(dim=1)
+            if bool(finite.all()):
+                return rows
+            bad = torch.nonzero(~finite).flatten()
+            shown = [start + int(i) for i in bad[:_ROWS_SHOWN]]
+            raise NonFiniteEmbeddingError(shown, int(bad.numel()), (start, stop), batch.n)
+        return rows
+
+    def _embed(self, rows: _Rows) -> torch.Tensor:
+        """Return the float32 embeddings of one chunk (not yet checked for finiteness)."""
+        n = rows.n
         need_grad = self.embedding != "features"
         capture = HeadCapture(self.head, self.head_name, grad_after=need_grad)
-        with torch.enable_grad():
+        # Grad mode on for the loss (also when called under no_grad or inference_mode, whose
+        # tensors autograd cannot record); the model's forward itself runs under no_grad.
+        with torch.inference_mode(False), torch.enable_grad():
             with capture, torch.no_grad():
-                returned = self.model(*inputs, **kw_inputs)
+                returned = self.model(*rows.inputs, **rows.kw_inputs)
             x, z = capture.result(n)
             if not need_grad:
                 return x.reshape(n, -1).to(torch.float32)
-            g = self._output_gradient(returned, z, actions, mask, loss_inputs, seed, first_row, n)
+            g = self._output_gradient(returned, z, rows)
         if self.embedding == "output_gradient":
             return g.reshape(n, -1).to(torch.float32)
         if self.method == "closed_form":
             return _linear_closed_form(self.head, x, g)
         return _vmap_grad(self.head, x, g)
 
-    def _output_gradient(
-        self,
-        returned: Any,
-        z: torch.Tensor,
-        actions: torch.Tensor | None,
-        mask: torch.Tensor | None,
-        loss_inputs: dict[str, Any],
-        seed: int | None,
-        first_row: int,
-        n: int,
-    ) -> torch.Tensor:
+    def _output_gradient(self, returned: Any, z: torch.Tensor, rows: _Rows) -> torch.Tensor:
         """Return the gradient of every row's loss (or Fisher form) w.r.t. the head's output."""
+        n = rows.n
         if self.output == "head":
             prediction = z
         elif self.output == "model":
@@ -394,7 +393,7 @@ class Embedder:
             prediction = self.output(returned)  # type: ignore[operator]
         loss = self.loss
         if isinstance(loss, CallableLoss):
-            surrogate = loss.per_sample(prediction, actions, loss_inputs, n).sum()
+            surrogate = loss.per_sample(prediction, rows.actions, rows.loss_inputs, n).sum()
         else:
             terms = loss.terms(prediction)
             shape = terms[0].shape
@@ -405,12 +404,14 @@ class Embedder:
                 )
             noise = None
             if self.label == "sampled":
-                rows = torch.arange(first_row, first_row + n, device=z.device)
-                assert seed is not None
-                noise = row_noise(seed, rows, tuple(shape[1:]), kind=loss.noise, dtype=z.dtype)
+                assert rows.seed is not None
+                index = torch.arange(rows.first_row, rows.first_row + n, device=z.device)
+                noise = row_noise(
+                    rows.seed, index, tuple(shape[1:]), kind=loss.noise, dtype=z.dtype
+                )
             detached = [t.detach() for t in terms]
-            coefs = loss.coefficients(detached, self.label, actions, noise)
-            weights = element_weights(shape, mask, loss.reduction, z.dtype)
+            coefs = loss.coefficients(detached, self.label, rows.actions, noise)
+            weights = element_weights(shape, rows.mask, loss.reduction, z.dtype)
             surrogate = sum(((c * weights) * t).sum() for c, t in zip(coefs, terms, strict=True))
         if not isinstance(surrogate, torch.Tensor) or not surrogate.requires_grad:
             raise ValueError(
@@ -426,56 +427,34 @@ class Embedder:
         return g
 
 
-class _Batch:
-    """One validated call: the inputs and how to compute rows ``[start, stop)`` of it."""
+@dataclass(frozen=True)
+class _Rows:
+    """The validated arguments of one call, or of one chunk of it (rows sliced together)."""
 
-    def __init__(
-        self,
-        embedder: Embedder,
-        inputs: tuple[Any, ...],
-        kw_inputs: dict[str, Any],
-        actions: torch.Tensor | None,
-        mask: torch.Tensor | None,
-        loss_inputs: dict[str, Any],
-        seed: int | None,
-        row_offset: int,
-        n: int,
-    ) -> None:
-        self.embedder = embedder
-        self.inputs = inputs
-        self.kw_inputs = kw_inputs
-        self.actions = actions
-        self.mask = mask
-        self.loss_inputs = loss_inputs
-        self.seed = seed
-        self.row_offset = row_offset
-        self.n = n
+    inputs: tuple[Any, ...]
+    kw_inputs: dict[str, Any]
+    actions: torch.Tensor | None
+    mask: torch.Tensor | None
+    loss_inputs: dict[str, Any]
+    seed: int | None
+    first_row: int  # global index of row 0: row_offset + where the chunk starts
+    n: int
 
-    def compute(self, start: int, stop: int) -> torch.Tensor:
-        """Embeddings of rows ``[start, stop)``, checked finite."""
+    def chunk(self, start: int, stop: int) -> _Rows:
+        """Return rows ``[start, stop)`` of every per-row tensor (views, no copy)."""
         inputs, kw_inputs, actions, mask, loss_inputs = slice_rows(
             (self.inputs, self.kw_inputs, self.actions, self.mask, self.loss_inputs), start, stop
         )
-        rows = self.embedder._embed(
+        return _Rows(
             inputs,
             kw_inputs,
             actions,
             mask,
             loss_inputs,
             self.seed,
-            self.row_offset + start,
+            self.first_row + start,
             stop - start,
         )
-        # One reduction pass: a row holding NaN or inf has a non-finite sum. Only then (or on
-        # an overflowing sum of finite values) pay for the exact element-wise test.
-        if not bool(torch.isfinite(rows.sum(dim=1)).all()):
-            finite = torch.isfinite(rows).all(dim=1)
-            if bool(finite.all()):
-                return rows
-            bad = torch.nonzero(~finite).flatten()
-            shown = [start + int(i) for i in bad[:_ROWS_SHOWN]]
-            raise NonFiniteEmbeddingError(shown, int(bad.numel()), (start, stop), self.n)
-        return rows
 
 
 def _linear_closed_form(head: nn.Module, x: torch.Tensor, g: torch.Tensor) -> torch.Tensor:

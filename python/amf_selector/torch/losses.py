@@ -216,21 +216,18 @@ class GaussianNLL:
 
 
 @dataclass(frozen=True)
-class MSE:
-    """Squared error ``0.5 * ((y - a) / scale)**2``: the NLL of ``N(y, scale**2)`` up to a constant.
+class _FixedScaleLoss:
+    """A deterministic head's loss: the NLL of a fixed-scale distribution around ``y``.
 
-    Parameters
-    ----------
-    scale : float, optional
-        The Gaussian's fixed standard deviation (default 1).
-    reduction : {"sum", "mean"}, optional
-        Reduction of a row's elements (default ``sum``).
+    Subclasses give the coefficient of ``y`` and the log density as functions of the residual
+    ``r = a - y`` (for ``sampled``, ``r = scale * noise``); ``expected`` is ``1 / scale`` for
+    both (the square root of the location's Fisher information).
     """
 
     scale: float = 1.0
     reduction: Reduction = "sum"
-    name: ClassVar[str] = "mse"
-    noise: ClassVar[str] = "normal"
+    name: ClassVar[str] = ""
+    noise: ClassVar[str] = ""
 
     def __post_init__(self) -> None:
         """Check the options."""
@@ -255,21 +252,48 @@ class MSE:
             return (torch.full_like(y, 1.0 / self.scale),)
         if label == "sampled":
             assert noise is not None
-            return (-noise / self.scale,)  # a - y = scale * noise
-        a = _check_target("actions", actions, y)
-        return (-(a - y) / self.scale**2,)
+            return (self._coefficient(self.scale * noise),)
+        return (self._coefficient(_check_target("actions", actions, y) - y),)
 
     def log_prob(
         self, prediction: Any, actions: torch.Tensor, mask: torch.Tensor | None = None
     ) -> torch.Tensor:
-        """Gaussian log-likelihood of ``actions`` with standard deviation ``scale``, shape (n,)."""
+        """Log-likelihood of ``actions`` per row (summed over unmasked elements), shape (n,)."""
         (y,) = self.terms(prediction)
-        z = (_check_target("actions", actions, y) - y) / self.scale
-        return _row_sum(-(0.5 * z * z + math.log(self.scale) + _HALF_LOG_2PI), mask)
+        return _row_sum(self._log_density(_check_target("actions", actions, y) - y), mask)
+
+    def _coefficient(self, residual: torch.Tensor) -> torch.Tensor:
+        raise NotImplementedError
+
+    def _log_density(self, residual: torch.Tensor) -> torch.Tensor:
+        raise NotImplementedError
 
 
 @dataclass(frozen=True)
-class L1:
+class MSE(_FixedScaleLoss):
+    """Squared error ``0.5 * ((y - a) / scale)**2``: the NLL of ``N(y, scale**2)`` up to a constant.
+
+    Parameters
+    ----------
+    scale : float, optional
+        The Gaussian's fixed standard deviation (default 1).
+    reduction : {"sum", "mean"}, optional
+        Reduction of a row's elements (default ``sum``).
+    """
+
+    name: ClassVar[str] = "mse"
+    noise: ClassVar[str] = "normal"
+
+    def _coefficient(self, residual: torch.Tensor) -> torch.Tensor:
+        return -residual / self.scale**2
+
+    def _log_density(self, residual: torch.Tensor) -> torch.Tensor:
+        z = residual / self.scale
+        return -(0.5 * z * z + math.log(self.scale) + _HALF_LOG_2PI)
+
+
+@dataclass(frozen=True)
+class L1(_FixedScaleLoss):
     """Absolute error ``|y - a| / scale``: the NLL of ``Laplace(y, scale)`` up to a constant.
 
     Parameters
@@ -281,45 +305,14 @@ class L1:
         Reduction of a row's elements (default ``sum``).
     """
 
-    scale: float = 1.0
-    reduction: Reduction = "sum"
     name: ClassVar[str] = "l1"
     noise: ClassVar[str] = "laplace"
 
-    def __post_init__(self) -> None:
-        """Check the options."""
-        if not (self.scale > 0.0 and math.isfinite(self.scale)):
-            raise ValueError(f"scale must be a positive finite number; got {self.scale}")
-        _check_reduction(self.reduction)
+    def _coefficient(self, residual: torch.Tensor) -> torch.Tensor:
+        return -torch.sign(residual) / self.scale  # 0 where a == y, as torch's abs backward
 
-    def terms(self, prediction: Any) -> tuple[torch.Tensor]:
-        """Return ``(y,)``: the prediction itself, one tensor of shape (n, ...)."""
-        return (_deterministic_prediction(self.name, prediction),)
-
-    def coefficients(
-        self,
-        terms: Sequence[torch.Tensor],
-        label: str,
-        actions: torch.Tensor | None,
-        noise: torch.Tensor | None,
-    ) -> tuple[torch.Tensor]:
-        """Per-element coefficient of ``y`` for a label (module docstring)."""
-        (y,) = terms
-        if label == "expected":
-            return (torch.full_like(y, 1.0 / self.scale),)
-        if label == "sampled":
-            assert noise is not None
-            return (-torch.sign(noise) / self.scale,)  # sign(a - y) = sign(noise)
-        a = _check_target("actions", actions, y)
-        return (-torch.sign(a - y) / self.scale,)
-
-    def log_prob(
-        self, prediction: Any, actions: torch.Tensor, mask: torch.Tensor | None = None
-    ) -> torch.Tensor:
-        """Laplace log-likelihood of ``actions`` with scale ``scale``, shape (n,)."""
-        (y,) = self.terms(prediction)
-        err = (_check_target("actions", actions, y) - y).abs() / self.scale
-        return _row_sum(-(err + math.log(2.0 * self.scale)), mask)
+    def _log_density(self, residual: torch.Tensor) -> torch.Tensor:
+        return -(residual.abs() / self.scale + math.log(2.0 * self.scale))
 
 
 @dataclass(frozen=True)
