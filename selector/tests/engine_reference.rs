@@ -1751,3 +1751,123 @@ fn large_request_timing() {
         );
     }
 }
+
+/// `vtl` over one-row candidate blocks (activeft's setting), which the engine computes
+/// incrementally (rank-one updates of every candidate's variance and target moment after
+/// each pick) once N > d + d²/R: random requests with tasks of one or several one-row blocks
+/// (block weights, so a task can be picked again), and adversarial ones (duplicated and
+/// collinear rows, norms spread over 1e6, exact ties, overall scales 1e±6), with and without
+/// conditioning, on every path; one request has 2,500 candidates, so the scans split into
+/// several chunks over two workers.
+#[test]
+fn one_row_vtl_matches_dense_reference() {
+    let mut rng = SplitMix(20_261_217);
+    let mut cases: Vec<(String, Req)> = Vec::new();
+    for (i, &(d, n_cond, batch)) in [(3, 0, 4), (8, 0, 7), (8, 5, 4), (17, 0, 3), (17, 20, 5)]
+        .iter()
+        .enumerate()
+    {
+        let mut req = one_row_request(&mut rng, d, n_cond, batch, 24, i % 2 == 0);
+        cases.push((format!("random d={d} n_D={n_cond} B={batch}"), req.clone()));
+        // duplicated candidates (the same row in two tasks: an exact tie) and a duplicate
+        // of a conditioning or target row
+        let row: Vec<f64> = req.cands[..d].iter().map(|&x| x as f64).collect();
+        let tasks = req.params.n_tasks;
+        req.push_block(tasks - 1, std::slice::from_ref(&row), None);
+        req.push_block(tasks - 2, &[row], None);
+        let target: Vec<f64> = req.targets[..d].iter().map(|&x| x as f64).collect();
+        req.push_block(0, &[target], None);
+        cases.push((format!("duplicates d={d} n_D={n_cond}"), req.clone()));
+        // norms spread over 1e6, and overall scales
+        let mut mixed = req.clone();
+        for (j, x) in mixed.cands.iter_mut().enumerate() {
+            *x *= [1e3, 1.0, 1e-3][(j / d) % 3];
+        }
+        cases.push((format!("mixed norms d={d} n_D={n_cond}"), mixed));
+        for s in [1e-6f32, 1e6] {
+            let mut scaled = req.scaled(s);
+            scaled.params.normalize = true;
+            cases.push((format!("scale {s} d={d} n_D={n_cond}"), scaled));
+        }
+    }
+    // nearly collinear candidates and targets
+    let d = 6;
+    let mut req = one_row_request(&mut rng, d, 3, 4, 12, false);
+    let dir: Vec<f64> = (0..d).map(|_| rng.normal()).collect();
+    for (j, row) in req.cands.chunks_mut(d).enumerate() {
+        let s = 0.5 + (j % 5) as f64;
+        for (x, v) in row.iter_mut().zip(jitter(&mut rng, &dir, 1e-3)) {
+            *x = (s * v) as f32;
+        }
+    }
+    for row in req.targets.chunks_mut(d) {
+        for (x, v) in row.iter_mut().zip(jitter(&mut rng, &dir, 1e-6)) {
+            *x = v as f32;
+        }
+    }
+    cases.push(("collinear".into(), req));
+    for path in all_paths() {
+        reset_worst();
+        for (label, req) in &cases {
+            check_path(req, &format!("one-row vtl {label} {path:?}"), &path);
+        }
+        report_worst(&format!("one-row vtl {path:?}"));
+    }
+    let big = one_row_request(&mut rng, 8, 4, 4, 2500, true);
+    check_against_reference(&big, "one-row vtl, 2,500 candidates");
+}
+
+/// A `vtl` request whose blocks are single rows, `n_tasks` of them shared by `tasks` tasks
+/// (two blocks for some, with block weights when `weighted`), with N > d + d²/R targets so
+/// that the engine's incremental path applies.
+fn one_row_request(
+    rng: &mut SplitMix,
+    d: usize,
+    n_cond: usize,
+    batch: u32,
+    tasks: usize,
+    weighted: bool,
+) -> Req {
+    let params = RankParams {
+        objective: Objective::Vtl,
+        noise_var: [0.1, 0.01][rng.below(2)],
+        prior_var: [1.0, 2.5][rng.below(2)],
+        normalize: rng.chance(0.5),
+        batch_size: batch,
+        n_tasks: tasks as u32 + 2,
+        ..RankParams::default()
+    };
+    let mut req = Req::empty(d, params);
+    let centers: Vec<Vec<f64>> = (0..4)
+        .map(|_| (0..d).map(|_| rng.normal()).collect())
+        .collect();
+    let n_targets = 2 * d + 10 + rng.below(10);
+    for _ in 0..n_targets {
+        let c = &centers[rng.below(4)];
+        req.targets
+            .extend(jitter(rng, c, 0.7).iter().map(|&x| x as f32));
+    }
+    if rng.chance(0.6) {
+        req.target_weights = Some((0..n_targets).map(|_| rng.unif() as f32 + 0.1).collect());
+    }
+    for _ in 0..n_cond {
+        let c = &centers[rng.below(4)];
+        req.cond
+            .extend(jitter(rng, c, 0.7).iter().map(|&x| x as f32));
+    }
+    for t in 0..tasks as u32 {
+        for _ in 0..1 + usize::from(rng.chance(0.25)) {
+            let c = rng.below(4);
+            let row = jitter(rng, &centers[c], 0.7);
+            let w = weighted.then(|| (0.2 + rng.unif()) as f32);
+            req.push_block(t, &[row], w);
+        }
+    }
+    let (n, r) = (req.n_targets() as f64, req.n_cands() as f64);
+    let df = d as f64;
+    assert!(
+        n * r * df > r * df * df + df * df * df,
+        "the request must take the incremental path"
+    );
+    req
+}

@@ -23,6 +23,7 @@ use super::dense::ColMat;
 use super::elem::Elem;
 use super::error::EngineError;
 use super::kernel;
+use super::lanes;
 use super::parallel;
 use super::plan;
 use super::posterior::{cholesky_lower, Posterior};
@@ -142,11 +143,14 @@ fn transform_sub_panel<T: Elem>(
         let mut ub = x.rb_mut().subcols_mut(cols.start, m);
         solve_lower_triangular_in_place(gram.as_ref(), ub.rb_mut().transpose_mut(), Par::Seq);
         for j in 0..m {
-            let src = ub.rb().col(j);
-            let mut dst = out.rb_mut().col_mut(cols.start + j);
-            for i in 0..p.dim {
-                dst[i] = T::from_f64(p.scale * src[i]);
-            }
+            let src = ub
+                .rb()
+                .col(j)
+                .try_as_col_major()
+                .expect("column-major staging");
+            let dst = out.rb_mut().col_mut(cols.start + j);
+            let dst = dst.try_as_col_major_mut().expect("column-major panel");
+            lanes::scale_round(src.as_slice(), p.scale, dst.as_slice_mut());
         }
     }
     Ok(own)

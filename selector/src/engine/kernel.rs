@@ -12,6 +12,7 @@ use amf_bridge::view::{MatrixView, RankParams};
 
 use super::dense::ColMat;
 use super::error::EngineError;
+use super::lanes;
 
 /// sqrt(σ_p²/κ): the factor that turns an embedding φ into kernel features ψ.
 pub(crate) fn feature_scale(
@@ -73,9 +74,7 @@ pub(crate) fn load_columns(
     dst: &mut ColMat,
 ) {
     for (j, r) in rows.enumerate() {
-        for (o, &x) in dst.col_mut(j).iter_mut().zip(src.row(r)) {
-            *o = scale * f64::from(x);
-        }
+        lanes::scale_into(src.row(r), scale, dst.col_mut(j));
     }
 }
 
@@ -89,10 +88,7 @@ pub(crate) fn load_weighted_columns(
     dst: &mut ColMat,
 ) {
     for (j, r) in rows.enumerate() {
-        let s = scale * weights[r].sqrt();
-        for (o, &x) in dst.col_mut(j).iter_mut().zip(src.row(r)) {
-            *o = s * f64::from(x);
-        }
+        lanes::scale_into(src.row(r), scale * weights[r].sqrt(), dst.col_mut(j));
     }
 }
 

@@ -18,6 +18,7 @@
 //! - `plan`: cost model (weight vs function space), precision, panels; [`Tuning`];
 //! - `kernel`: κ and the f32 → scaled f64 feature columns;
 //! - `dense`: padded column-major buffers as faer views; `elem`: f32/f64 behind one trait;
+//! - `lanes`: vectorised f32-row and f64 dot products (AVX2+FMA when the CPU has it);
 //! - `posterior`: P⁻¹ in weight space (d×d Cholesky, rank-m updates) or function space
 //!   (kernel-matrix Cholesky, bordering);
 //! - `variances`: v_a of every target, once;
@@ -48,6 +49,7 @@ mod error;
 mod gains;
 mod greedy;
 mod kernel;
+mod lanes;
 mod moment;
 mod options;
 mod parallel;

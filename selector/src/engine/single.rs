@@ -11,7 +11,9 @@
 //!
 //! Both k_jb and m_b are dot products of the raw candidate rows with two d-vectors (u_j and
 //! t_j = P⁻¹G u_j), so a step after the first costs O(R·d + d²) instead of the 2·R·d² of
-//! re-transforming every candidate, and no d × R matrix is ever held. P⁻¹x is the conditioned
+//! re-transforming every candidate, and no d × R matrix is ever held: one pass over the f32
+//! candidate rows, both products of a row together in AVX2 registers ([`super::lanes`]),
+//! split over the cores by row chunks (activeft's problem: 20 MB per step, from the L3 cache). P⁻¹x is the conditioned
 //! posterior's solve minus the picks' rank-one terms Σ_i g_i (g_iᵀx)/σ_i. The first step is the
 //! full transform (f64), as in [`super::gains`]. Exact: the same quantities as the general path,
 //! in a different order of operations.
@@ -21,8 +23,7 @@ use std::time::Instant;
 
 use faer::linalg::matmul::matmul;
 use faer::linalg::matmul::triangular::{self, BlockStructure};
-use faer::prelude::{Reborrow, ReborrowMut};
-use faer::{Accum, MatMut, MatRef, Par};
+use faer::{Accum, Par};
 
 use amf_bridge::view::Objective;
 
@@ -32,6 +33,7 @@ use super::error::EngineError;
 use super::gains;
 use super::greedy::Selection;
 use super::kernel;
+use super::lanes;
 use super::moment;
 use super::parallel;
 use super::plan;
@@ -82,40 +84,38 @@ impl Moment {
         }
     }
 
-    /// x_jᵀ G x_j of every column of `x`; `work` (same shape) is clobbered.
-    fn quadratic_forms(&self, x: MatRef<'_, f64>, mut work: MatMut<'_, f64>) -> Vec<f64> {
-        let out = match self {
-            Moment::Factor(l) => {
-                triangular::matmul(
-                    work.rb_mut(),
-                    BlockStructure::Rectangular,
-                    Accum::Replace,
-                    l.as_ref().transpose(),
-                    BlockStructure::TriangularUpper,
-                    x,
-                    BlockStructure::Rectangular,
-                    1.0,
-                    Par::Seq,
-                );
-                (0..x.ncols())
-                    .map(|j| work.rb().col(j).iter().map(|v| v * v).sum())
-                    .collect()
-            }
-            Moment::Full(g) => {
-                matmul(work.rb_mut(), Accum::Replace, g.as_ref(), x, 1.0, Par::Seq);
-                (0..x.ncols())
-                    .map(|j| {
-                        x.col(j)
-                            .iter()
-                            .zip(work.rb().col(j).iter())
-                            .map(|(a, b)| a * b)
-                            .sum()
-                    })
-                    .collect()
-            }
-        };
+    /// x_jᵀ G x_j of the first `len` columns of `x`; `work` (same shape) is clobbered.
+    fn quadratic_forms(&self, x: &ColMat, work: &mut ColMat, len: usize) -> Vec<f64> {
+        let xs = x.first_cols(len);
+        match self {
+            Moment::Factor(l) => triangular::matmul(
+                work.first_cols_mut(len),
+                BlockStructure::Rectangular,
+                Accum::Replace,
+                l.as_ref().transpose(),
+                BlockStructure::TriangularUpper,
+                xs,
+                BlockStructure::Rectangular,
+                1.0,
+                Par::Seq,
+            ),
+            Moment::Full(g) => matmul(
+                work.first_cols_mut(len),
+                Accum::Replace,
+                g.as_ref(),
+                xs,
+                1.0,
+                Par::Seq,
+            ),
+        }
         cpu::clear_upper_state();
-        out
+        (0..len)
+            .map(|j| match self {
+                // ‖L_Gᵀx‖² or xᵀ(Gx).
+                Moment::Factor(_) => lanes::sum_squares(work.col(j)),
+                Moment::Full(_) => lanes::dot(x.col(j), work.col(j)),
+            })
+            .collect()
     }
 
     /// G u (a d × 1 column).
@@ -178,52 +178,12 @@ impl Picks {
         post.solve_blocks(x.first_cols_mut(1), one, true);
         let xs = x.col_mut(0);
         for (g, sigma) in &self.terms {
-            let coef = dot(g, &orig) / sigma;
+            let coef = lanes::dot(g, &orig) / sigma;
             for (o, gi) in xs.iter_mut().zip(g) {
                 *o -= coef * gi;
             }
         }
     }
-}
-
-/// Σ a_i b_i in four lanes (a fixed order, vectorisable).
-#[inline(always)]
-fn dot(a: &[f64], b: &[f64]) -> f64 {
-    let mut lanes = [0.0f64; 4];
-    let n = a.len().min(b.len()) / 4 * 4;
-    for (x, y) in a[..n].chunks_exact(4).zip(b[..n].chunks_exact(4)) {
-        for l in 0..4 {
-            lanes[l] += x[l] * y[l];
-        }
-    }
-    let tail: f64 = a[n..].iter().zip(&b[n..]).map(|(x, y)| x * y).sum();
-    lanes.iter().sum::<f64>() + tail
-}
-
-/// (φ·u, φ·t) of one raw f32 row, accumulated in f64 in eight lanes (a fixed order).
-#[inline(always)]
-fn dots2(row: &[f32], u: &[f64], t: &[f64]) -> (f64, f64) {
-    let mut a = [0.0f64; 8];
-    let mut m = [0.0f64; 8];
-    let chunks = row.len() / 8 * 8;
-    for ((r, uu), tt) in row[..chunks]
-        .chunks_exact(8)
-        .zip(u[..chunks].chunks_exact(8))
-        .zip(t[..chunks].chunks_exact(8))
-    {
-        for l in 0..8 {
-            let x = f64::from(r[l]);
-            a[l] += x * uu[l];
-            m[l] += x * tt[l];
-        }
-    }
-    let (mut sa, mut sm) = (a.iter().sum::<f64>(), m.iter().sum::<f64>());
-    for i in chunks..row.len() {
-        let x = f64::from(row[i]);
-        sa += x * u[i];
-        sm += x * t[i];
-    }
-    (sa, sm)
 }
 
 /// c_b (posterior variances) and q_b = u_bᵀ G u_b of every candidate row at `post`, a panel of
@@ -247,7 +207,7 @@ fn initial_pass(
             kernel::load_columns(p.req.candidates, rows, p.scale, x);
             let c: Vec<f64> = if post.observed() == 0 {
                 // The prior: u_b = ψ_b, c_b = ‖ψ_b‖².
-                (0..len).map(|j| dot(x.col(j), x.col(j))).collect()
+                (0..len).map(|j| lanes::sum_squares(x.col(j))).collect()
             } else {
                 let blocks: Vec<Range<usize>> = (0..len).map(|j| j..j + 1).collect();
                 let solve = post.solve_blocks(x.first_cols_mut(len), &blocks, true);
@@ -258,7 +218,7 @@ fn initial_pass(
                     .collect()
             };
             let mid = Instant::now();
-            let q = g.quadratic_forms(x.first_cols(len), gx.first_cols_mut(len));
+            let q = g.quadratic_forms(x, gx, len);
             (
                 c,
                 q,
@@ -373,9 +333,9 @@ pub(crate) fn greedy(
         kernel::load_columns(p.req.candidates, j..j + 1, p.scale, &mut u);
         let psi: Vec<f64> = u.col(0).to_vec();
         picks.solve(&post, &mut u);
-        let sigma = dot(&psi, u.col(0)).max(0.0) + p.noise;
+        let sigma = lanes::dot(&psi, u.col(0)).max(0.0) + p.noise;
         let mut h = g.apply(&u);
-        let qj = dot(u.col(0), h.col(0));
+        let qj = lanes::dot(u.col(0), h.col(0));
         picks.solve(&post, &mut h);
         let (uu, tt) = (u.col(0).to_vec(), h.col(0).to_vec());
         let s = p.scale;
@@ -394,7 +354,7 @@ pub(crate) fn greedy(
             || (),
             |_, (first, (cc, qq))| {
                 for (i, (cb, qb)) in cc.iter_mut().zip(qq.iter_mut()).enumerate() {
-                    let (a, m) = dots2(p.req.candidates.row(first + i), &uu, &tt);
+                    let (a, m) = lanes::dots2(p.req.candidates.row(first + i), &uu, &tt);
                     let (k, m) = (s * a, s * m);
                     let beta = k / sigma;
                     *cb -= k * beta;
