@@ -6,6 +6,7 @@
 
 use std::path::PathBuf;
 use std::process::ExitCode;
+use std::time::Instant;
 
 use clap::{Parser, Subcommand};
 
@@ -58,6 +59,10 @@ enum Command {
         /// TOML configuration file (limits, defaults, threads).
         #[arg(long)]
         config: Option<PathBuf>,
+        /// Print where the time went (reading the file, validation, compute, writing the
+        /// answer, and the total since the process entered main) as one JSON line on stderr.
+        #[arg(long)]
+        timings: bool,
     },
     /// Print the wire layout (structs, offsets, codes, service names).
     WireLayout {
@@ -78,7 +83,7 @@ fn init_logging() {
         .init();
 }
 
-fn run(cli: Cli) -> Result<(), Box<dyn std::error::Error>> {
+fn run(cli: Cli, entered: Instant) -> Result<(), Box<dyn std::error::Error>> {
     match cli.command {
         Command::Serve {
             instance,
@@ -101,13 +106,25 @@ fn run(cli: Cli) -> Result<(), Box<dyn std::error::Error>> {
             input,
             output,
             config,
+            timings,
         } => {
             let config = Config::load(config.as_deref())?;
-            let outcome = offline::rank_file(&input, &config.handler())?;
+            let (outcome, phases) = offline::rank_file_timed(&input, &config.handler())?;
+            let writing = Instant::now();
             if output.as_os_str() == "-" {
                 println!("{}", serde_json::to_string_pretty(&outcome)?);
             } else {
                 offline::write_json(&outcome, &output)?;
+            }
+            if timings {
+                let line = serde_json::json!({
+                    "read_us": phases.read_us,
+                    "validate_us": phases.validate_us,
+                    "compute_us": phases.compute_us,
+                    "write_us": writing.elapsed().as_secs_f64() * 1e6,
+                    "main_us": entered.elapsed().as_secs_f64() * 1e6,
+                });
+                eprintln!("{line}");
             }
         }
         Command::WireLayout { json: _ } => {
@@ -122,7 +139,8 @@ fn run(cli: Cli) -> Result<(), Box<dyn std::error::Error>> {
 }
 
 fn main() -> ExitCode {
-    match run(Cli::parse()) {
+    let entered = Instant::now();
+    match run(Cli::parse(), entered) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
             eprintln!("amf-selector: {e}");

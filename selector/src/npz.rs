@@ -57,107 +57,284 @@ pub enum NpzError {
 /// Room for the `.npy` headers of the arrays beyond the request's payload bytes.
 pub const HEADER_SLACK_BYTES: u64 = 1 << 20;
 
-/// Reads every array of an `.npz` file, keyed by name (without the `.npy` suffix).
+/// The longest `.npy` header read (numpy's own `np.load` refuses headers over 10,000 bytes
+/// by default); a longer one is an error, not an allocation of whatever length it claims.
+pub const MAX_HEADER_BYTES: usize = 64 << 10;
+
+/// What an `.npy` header says: dtype, order and shape, and where the data starts.
+#[derive(Debug, Clone, PartialEq)]
+pub struct NpyHeader {
+    /// The numpy dtype string, e.g. `<f4`.
+    pub descr: String,
+    pub fortran: bool,
+    pub shape: Vec<usize>,
+    /// Bytes before the data (magic, version, length and the header text).
+    pub data_offset: usize,
+}
+
+impl NpyHeader {
+    /// Number of elements.
+    pub fn count(&self) -> Result<usize, String> {
+        self.shape
+            .iter()
+            .try_fold(1usize, |a, &s| a.checked_mul(s))
+            .ok_or_else(|| "shape overflows".to_string())
+    }
+
+    /// Bytes of data the shape and dtype need.
+    pub fn data_bytes(&self) -> Result<usize, String> {
+        let (_, _, size) = split_descr(&self.descr)?;
+        self.count()?
+            .checked_mul(size)
+            .ok_or_else(|| "array too large".to_string())
+    }
+}
+
+/// One array of an archive: its name (without `.npy`) and header, as listed by
+/// [`NpzFile::headers`].
+#[derive(Debug, Clone)]
+pub struct NpzEntry {
+    pub name: String,
+    pub header: NpyHeader,
+    index: usize,
+}
+
+/// An open `.npz` archive whose arrays are read one at a time, within a byte budget.
 ///
-/// Only regular files are read (after symbolic links): opening a FIFO would block until a
-/// writer appears. The uncompressed arrays may hold at most `max_payload_bytes` plus
-/// [`HEADER_SLACK_BYTES`]; the sizes the archive claims are not trusted, the bytes actually
-/// inflated are counted, so neither a lying header nor a deflate bomb can exhaust memory.
+/// The budget is the request's payload limit plus [`HEADER_SLACK_BYTES`]: every header and data
+/// byte read counts against it, and an array whose shape and dtype need more than what is left
+/// is refused before anything is read or allocated. The sizes the archive claims are never
+/// trusted and only the bytes a header asks for are inflated, so neither a lying header nor a
+/// deflate bomb can exhaust memory.
+pub struct NpzFile {
+    path: String,
+    archive: zip::ZipArchive<std::fs::File>,
+    budget: u64,
+    limit: u64,
+}
+
+impl NpzFile {
+    /// Opens `path` (a regular file, after symbolic links: opening a FIFO would block until a
+    /// writer appears) for reading at most `max_payload_bytes` plus [`HEADER_SLACK_BYTES`].
+    pub fn open(path: &Path, max_payload_bytes: u64) -> Result<Self, NpzError> {
+        let p = path.display().to_string();
+        let meta = std::fs::metadata(path).map_err(|source| NpzError::Open {
+            path: p.clone(),
+            source,
+        })?;
+        if !meta.is_file() {
+            return Err(NpzError::NotRegular { path: p });
+        }
+        let file = std::fs::File::open(path).map_err(|source| NpzError::Open {
+            path: p.clone(),
+            source,
+        })?;
+        let archive = zip::ZipArchive::new(file).map_err(|e| NpzError::Zip {
+            path: p.clone(),
+            detail: e.to_string(),
+        })?;
+        let limit = max_payload_bytes.saturating_add(HEADER_SLACK_BYTES);
+        Ok(Self {
+            path: p,
+            archive,
+            budget: limit,
+            limit,
+        })
+    }
+
+    /// Takes `bytes` from the budget, or says the arrays are too large.
+    fn spend(&mut self, bytes: usize) -> Result<(), NpzError> {
+        match self.budget.checked_sub(bytes as u64) {
+            Some(left) => {
+                self.budget = left;
+                Ok(())
+            }
+            None => Err(NpzError::TooLarge {
+                path: self.path.clone(),
+                limit: self.limit,
+            }),
+        }
+    }
+
+    /// The header of every array, in archive order (only the first bytes of each entry are
+    /// read).
+    pub fn headers(&mut self) -> Result<Vec<NpzEntry>, NpzError> {
+        let mut out = Vec::with_capacity(self.archive.len());
+        for index in 0..self.archive.len() {
+            let (name, prefix) = {
+                let path = &self.path;
+                let entry = self
+                    .archive
+                    .by_index(index)
+                    .map_err(|e| zip_error(path, e))?;
+                let raw_name = entry.name().map_err(|e| zip_error(path, e))?;
+                let name = raw_name.trim_end_matches(".npy").to_string();
+                let array_error = |detail: String| NpzError::Array {
+                    name: name.clone(),
+                    detail,
+                };
+                let mut prefix = Vec::with_capacity(256);
+                let mut reader = entry.take(MAX_HEADER_BYTES as u64);
+                // The fixed part first, then exactly the header length it announces.
+                (&mut reader)
+                    .take(12)
+                    .read_to_end(&mut prefix)
+                    .map_err(|e| array_error(e.to_string()))?;
+                let total = header_end(&prefix).map_err(array_error)?;
+                if total > MAX_HEADER_BYTES {
+                    return Err(array_error(format!(
+                        "the .npy header claims {total} bytes; at most {MAX_HEADER_BYTES}"
+                    )));
+                }
+                (&mut reader)
+                    .take((total - prefix.len().min(total)) as u64)
+                    .read_to_end(&mut prefix)
+                    .map_err(|e| array_error(e.to_string()))?;
+                (name, prefix)
+            };
+            self.spend(prefix.len())?;
+            let header = parse_header(&prefix).map_err(|detail| NpzError::Array {
+                name: name.clone(),
+                detail,
+            })?;
+            out.push(NpzEntry {
+                name,
+                header,
+                index,
+            });
+        }
+        Ok(out)
+    }
+
+    /// Reads exactly `dst.len()` data bytes of `entry` (after its header) into `dst`.
+    pub fn read_data_into(&mut self, entry: &NpzEntry, dst: &mut [u8]) -> Result<(), NpzError> {
+        self.spend(dst.len())?;
+        let array_error = |detail: String| NpzError::Array {
+            name: entry.name.clone(),
+            detail,
+        };
+        let path = &self.path;
+        let mut reader = self
+            .archive
+            .by_index(entry.index)
+            .map_err(|e| zip_error(path, e))?;
+        let skipped = std::io::copy(
+            &mut (&mut reader).take(entry.header.data_offset as u64),
+            &mut std::io::sink(),
+        )
+        .map_err(|e| array_error(e.to_string()))?;
+        if skipped != entry.header.data_offset as u64 {
+            return Err(array_error("truncated header".into()));
+        }
+        reader.read_exact(dst).map_err(|e| {
+            array_error(format!(
+                "holds fewer data bytes than shape {:?} and dtype {} need ({}): {e}",
+                entry.header.shape,
+                entry.header.descr,
+                dst.len()
+            ))
+        })
+    }
+
+    /// The whole array of `entry`, its elements widened to one type per kind.
+    pub fn read(&mut self, entry: &NpzEntry) -> Result<NpyArray, NpzError> {
+        let array_error = |detail: String| NpzError::Array {
+            name: entry.name.clone(),
+            detail,
+        };
+        let need = entry.header.data_bytes().map_err(array_error)?;
+        if need as u64 > self.budget {
+            return Err(NpzError::TooLarge {
+                path: self.path.clone(),
+                limit: self.limit,
+            });
+        }
+        let mut body = vec![0u8; need];
+        self.read_data_into(entry, &mut body)?;
+        decode_array(&entry.header, &body).map_err(array_error)
+    }
+}
+
+fn zip_error(path: &str, e: impl std::fmt::Display) -> NpzError {
+    NpzError::Zip {
+        path: path.to_string(),
+        detail: e.to_string(),
+    }
+}
+
+/// Reads every array of an `.npz` file, keyed by name (without the `.npy` suffix), within the
+/// budget of [`NpzFile`].
 pub fn read_npz(
     path: &Path,
     max_payload_bytes: u64,
 ) -> Result<BTreeMap<String, NpyArray>, NpzError> {
-    let p = path.display().to_string();
-    let meta = std::fs::metadata(path).map_err(|source| NpzError::Open {
-        path: p.clone(),
-        source,
-    })?;
-    if !meta.is_file() {
-        return Err(NpzError::NotRegular { path: p });
-    }
-    let limit = max_payload_bytes.saturating_add(HEADER_SLACK_BYTES);
-    let mut budget = limit;
-    let file = std::fs::File::open(path).map_err(|source| NpzError::Open {
-        path: p.clone(),
-        source,
-    })?;
-    let mut archive = zip::ZipArchive::new(file).map_err(|e| NpzError::Zip {
-        path: p.clone(),
-        detail: e.to_string(),
-    })?;
+    let mut file = NpzFile::open(path, max_payload_bytes)?;
     let mut arrays = BTreeMap::new();
-    for i in 0..archive.len() {
-        let mut entry = archive.by_index(i).map_err(|e| NpzError::Zip {
-            path: p.clone(),
-            detail: e.to_string(),
-        })?;
-        let raw_name = entry.name().map_err(|e| NpzError::Zip {
-            path: p.clone(),
-            detail: e.to_string(),
-        })?;
-        let name = raw_name.trim_end_matches(".npy").to_string();
-        let claimed = entry.size().min(budget);
-        let mut bytes = Vec::with_capacity(usize::try_from(claimed).unwrap_or(0));
-        // Read one byte past the budget, so that reaching it is told from exceeding it.
-        (&mut entry)
-            .take(budget + 1)
-            .read_to_end(&mut bytes)
-            .map_err(|e| NpzError::Array {
-                name: name.clone(),
-                detail: e.to_string(),
-            })?;
-        if bytes.len() as u64 > budget {
-            return Err(NpzError::TooLarge { path: p, limit });
-        }
-        budget -= bytes.len() as u64;
-        let array = parse_npy(&bytes).map_err(|detail| NpzError::Array {
-            name: name.clone(),
-            detail,
-        })?;
-        arrays.insert(name, array);
+    for entry in file.headers()? {
+        let array = file.read(&entry)?;
+        arrays.insert(entry.name, array);
     }
     Ok(arrays)
 }
 
-/// Parses one `.npy` byte stream.
-pub fn parse_npy(bytes: &[u8]) -> Result<NpyArray, String> {
-    if bytes.len() < 10 || &bytes[..6] != b"\x93NUMPY" {
+/// Where the header text of an `.npy` stream ends (= where the data starts), from its first
+/// 10 (version 1) or 12 (versions 2 and 3) bytes.
+fn header_end(prefix: &[u8]) -> Result<usize, String> {
+    if prefix.len() < 10 || &prefix[..6] != b"\x93NUMPY" {
         return Err("not an .npy array (bad magic)".into());
     }
-    let major = bytes[6];
-    let (header_len, start): (usize, usize) = match major {
-        1 => (u16::from_le_bytes([bytes[8], bytes[9]]) as usize, 10),
+    match prefix[6] {
+        1 => Ok(10 + u16::from_le_bytes([prefix[8], prefix[9]]) as usize),
         2 | 3 => {
-            if bytes.len() < 12 {
+            if prefix.len() < 12 {
                 return Err("truncated header".into());
             }
-            (
-                u32::from_le_bytes([bytes[8], bytes[9], bytes[10], bytes[11]]) as usize,
-                12,
-            )
+            let len = u32::from_le_bytes([prefix[8], prefix[9], prefix[10], prefix[11]]);
+            Ok(12usize.saturating_add(len as usize))
         }
-        v => return Err(format!("unsupported .npy format version {v}")),
-    };
-    let end = start
-        .checked_add(header_len)
-        .filter(|&e| e <= bytes.len())
-        .ok_or("truncated header")?;
+        v => Err(format!("unsupported .npy format version {v}")),
+    }
+}
+
+/// Parses the header of an `.npy` stream (`bytes` holds at least the whole header).
+pub fn parse_header(bytes: &[u8]) -> Result<NpyHeader, String> {
+    let end = header_end(bytes)?;
+    if end > bytes.len() {
+        return Err("truncated header".into());
+    }
+    let start = if bytes[6] == 1 { 10 } else { 12 };
     let header = std::str::from_utf8(&bytes[start..end]).map_err(|_| "header is not text")?;
     let descr = dict_value(header, "descr").ok_or("header has no 'descr'")?;
     let descr = descr.trim_matches(|c| c == '\'' || c == '"').to_string();
     let fortran =
         dict_value(header, "fortran_order").ok_or("header has no 'fortran_order'")? == "True";
     let shape = parse_shape(dict_value(header, "shape").ok_or("header has no 'shape'")?)?;
-    let count = shape
-        .iter()
-        .try_fold(1usize, |a, &s| a.checked_mul(s))
-        .ok_or("shape overflows")?;
-    let body = &bytes[end..];
-    let mut data = decode_body(&descr, body, count)?;
-    if fortran && shape.len() > 1 {
-        data = to_c_order(data, &shape);
+    Ok(NpyHeader {
+        descr,
+        fortran,
+        shape,
+        data_offset: end,
+    })
+}
+
+/// Parses one `.npy` byte stream.
+pub fn parse_npy(bytes: &[u8]) -> Result<NpyArray, String> {
+    let header = parse_header(bytes)?;
+    decode_array(&header, &bytes[header.data_offset..])
+}
+
+/// The array of `header` from its data bytes, in C order.
+fn decode_array(header: &NpyHeader, body: &[u8]) -> Result<NpyArray, String> {
+    let count = header.count()?;
+    let mut data = decode_body(&header.descr, body, count)?;
+    if header.fortran && header.shape.len() > 1 {
+        data = to_c_order(data, &header.shape);
     }
-    Ok(NpyArray { shape, data, descr })
+    Ok(NpyArray {
+        shape: header.shape.clone(),
+        data,
+        descr: header.descr.clone(),
+    })
 }
 
 /// The text of `key`'s value in numpy's header dict (a Python literal).
@@ -400,6 +577,96 @@ mod tests {
         assert!(err.to_string().contains("max_request_bytes"), "{err}");
         let arrays = read_npz(&path, 8 << 20).unwrap();
         assert_eq!(arrays["targets"].shape, vec![1 << 20]);
+        std::fs::remove_file(path).unwrap();
+    }
+
+    /// An archive of stored (uncompressed) entries.
+    fn stored_npz(path: &Path, entries: &[(&str, Vec<u8>)]) {
+        use std::io::Write;
+        let file = std::fs::File::create(path).unwrap();
+        let mut zip = zip::ZipWriter::new(file);
+        let options = zip::write::SimpleFileOptions::default()
+            .compression_method(zip::CompressionMethod::Stored);
+        for (name, bytes) in entries {
+            zip.start_file(format!("{name}.npy"), options).unwrap();
+            zip.write_all(bytes).unwrap();
+        }
+        zip.finish().unwrap();
+    }
+
+    /// Headers are listed without reading the data; the data is read straight into a caller's
+    /// buffer, exactly as many bytes as shape and dtype say; a short body is an error naming
+    /// the array.
+    #[test]
+    fn headers_then_data_into_a_buffer() {
+        let path = scratch("two-phase.npz");
+        let body: Vec<u8> = [1.0f32, 2.0, 3.0, 4.0, 5.0, 6.0]
+            .iter()
+            .flat_map(|v| v.to_le_bytes())
+            .collect();
+        stored_npz(
+            &path,
+            &[
+                ("targets", npy("<f4", false, "(2, 3)", &body)),
+                ("short", npy("<f4", false, "(4,)", &body[..12])),
+            ],
+        );
+        let mut file = NpzFile::open(&path, 1 << 20).unwrap();
+        let entries = file.headers().unwrap();
+        assert_eq!(entries[0].name, "targets");
+        assert_eq!(entries[0].header.shape, vec![2, 3]);
+        assert_eq!(entries[0].header.data_bytes().unwrap(), 24);
+        let mut dst = vec![0u8; 24];
+        file.read_data_into(&entries[0], &mut dst).unwrap();
+        assert_eq!(dst, body);
+        assert_eq!(
+            file.read(&entries[0]).unwrap().data,
+            NpyData::Float(vec![1.0, 2.0, 3.0, 4.0, 5.0, 6.0])
+        );
+        let err = file.read(&entries[1]).unwrap_err().to_string();
+        assert!(
+            err.contains("\"short\"") && err.contains("fewer data bytes"),
+            "{err}"
+        );
+        std::fs::remove_file(path).unwrap();
+    }
+
+    /// A stored entry whose header claims far more data than the budget is refused before
+    /// anything is allocated, and so is a header that claims to be gigabytes long.
+    #[test]
+    fn lying_headers_are_refused_before_reading() {
+        let path = scratch("lying.npz");
+        let mut huge_header = b"\x93NUMPY\x02\x00".to_vec();
+        huge_header.extend_from_slice(&u32::MAX.to_le_bytes());
+        huge_header.extend_from_slice(b"{'descr': '<f4'");
+        stored_npz(
+            &path,
+            &[
+                (
+                    "targets",
+                    npy("<f4", false, "(1000000000, 1000)", &[0u8; 16]),
+                ),
+                ("candidates", huge_header),
+            ],
+        );
+        let mut file = NpzFile::open(&path, 1 << 20).unwrap();
+        let err = file.headers().unwrap_err().to_string();
+        assert!(
+            err.contains("\"candidates\"") && err.contains("at most"),
+            "{err}"
+        );
+        let arrays = read_npz(&path, 1 << 20);
+        assert!(arrays.is_err());
+        // Without the bad header, the lying shape is caught by the budget.
+        stored_npz(
+            &path,
+            &[(
+                "targets",
+                npy("<f4", false, "(1000000000, 1000)", &[0u8; 16]),
+            )],
+        );
+        let err = read_npz(&path, 1 << 20).unwrap_err();
+        assert!(matches!(err, NpzError::TooLarge { .. }), "{err}");
         std::fs::remove_file(path).unwrap();
     }
 

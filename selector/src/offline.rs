@@ -11,17 +11,21 @@
 //! (for pool and GP requests, an explicitly empty conditioning set).
 
 use std::collections::BTreeMap;
+use std::io::Write;
 use std::path::Path;
+use std::time::Instant;
 
 use amf_bridge::error::WireError;
 use amf_bridge::outcome::Answer;
 use amf_bridge::request::RequestParams;
-use amf_bridge::sections::SectionWriter;
 use amf_bridge::view::{Kernel, Objective};
-use amf_bridge::wire::{DType, ErrorCode, FieldId, RequestHeader, RequestKind};
+use amf_bridge::wire::{
+    DType, ErrorCode, FieldId, RequestHeader, RequestKind, SectionEntry, MAX_SECTIONS,
+    SECTION_ALIGN,
+};
 
 use crate::handler::{answer_request_guarded, HandlerConfig};
-use crate::npz::{read_npz, NpyArray, NpyData, NpzError};
+use crate::npz::{NpyArray, NpyData, NpzEntry, NpzError, NpzFile};
 
 /// Why the offline mode failed.
 #[derive(Debug, thiserror::Error)]
@@ -282,14 +286,64 @@ fn wire_bytes(field: FieldId, dtype: DType, a: &NpyArray) -> Result<Vec<u8>, Wir
     }
 }
 
+/// Where the offline mode's time goes (microseconds); `compute` and `validate` are the
+/// answer's own `compute_us` and `decode_us`.
+#[derive(Debug, Clone, Copy, Default, PartialEq, serde::Serialize)]
+pub struct FileTimings {
+    /// Opening the archive and reading every array into the request payload (including
+    /// dtype conversions).
+    pub read_us: f64,
+    /// Validating the payload (the service's `decode`).
+    pub validate_us: f64,
+    /// The engine.
+    pub compute_us: f64,
+}
+
+/// One array of the file and where its wire bytes go in the payload.
+struct Slot {
+    field: FieldId,
+    dtype: DType,
+    entry: NpzEntry,
+    offset: usize,
+    nbytes: usize,
+}
+
+impl Slot {
+    /// Whether the file stores the array exactly as the wire does (little-endian wire dtype,
+    /// C order), so that its data can be read straight into the payload.
+    fn stored_as_wire(&self) -> bool {
+        let h = &self.entry.header;
+        let wire = match self.dtype {
+            DType::F32 => "<f4",
+            DType::U32 => "<u4",
+            _ => return false,
+        };
+        h.descr == wire && (!h.fortran || h.shape.len() <= 1)
+    }
+}
+
 /// Answers the request stored in `input` (any kind).
 pub fn rank_file(input: &Path, config: &HandlerConfig) -> Result<Answer, OfflineError> {
-    let arrays = read_npz(input, config.limits.max_request_bytes)?;
+    rank_file_timed(input, config).map(|(answer, _)| answer)
+}
+
+/// [`rank_file`], also saying where the time went.
+///
+/// The arrays are read straight into the request payload, in the layout a client would
+/// send, when the file stores them in their wire dtype (what `amf_selector.save_request`
+/// writes); other dtypes are converted on the way, with the same range checks.
+pub fn rank_file_timed(
+    input: &Path,
+    config: &HandlerConfig,
+) -> Result<(Answer, FileTimings), OfflineError> {
+    let started = Instant::now();
+    let mut file = NpzFile::open(input, config.limits.max_request_bytes)?;
+    let entries = file.headers()?;
     let known = |k: &str| {
         ARRAY_FIELDS.iter().any(|(f, _)| f.name() == k)
             || PARAM_FIELDS.iter().any(|f| f.name() == k)
     };
-    if let Some(unknown) = arrays.keys().find(|k| !known(k)) {
+    if let Some(unknown) = entries.iter().map(|e| &e.name).find(|k| !known(k)) {
         let mut names: Vec<&str> = ARRAY_FIELDS.iter().map(|(f, _)| f.name()).collect();
         names.extend(PARAM_FIELDS.iter().map(|f| f.name()));
         return Err(bad(
@@ -302,72 +356,276 @@ pub fn rank_file(input: &Path, config: &HandlerConfig) -> Result<Answer, Offline
         )
         .into());
     }
-    let kind = kind(&arrays)?;
-    let params = params(&arrays)?;
-    let mut writer = SectionWriter::new();
-    let mut ids: Vec<u32> = Vec::new();
-    let mut n_task_counts = None;
-    let mut n_pool_tasks = None;
-    for (field, dtype) in ARRAY_FIELDS {
-        let Some(a) = arrays.get(field.name()) else {
+    let entry = |name: &str| entries.iter().find(|e| e.name == name);
+
+    // Scalar parameters: tiny, read whole (a "scalar" of many elements is refused unread).
+    let mut scalars = BTreeMap::new();
+    for field in PARAM_FIELDS {
+        let Some(e) = entry(field.name()) else {
             continue;
         };
-        if a.shape.len() > amf_bridge::wire::MAX_NDIM {
+        let count = e.header.count().unwrap_or(usize::MAX);
+        if count != 1 {
             return Err(bad(
                 ErrorCode::BadShape,
                 field,
                 format!(
-                    "{} has {} dimensions; at most 3",
+                    "{} must be a scalar (0-d array), got shape {:?}",
                     field.name(),
-                    a.shape.len()
+                    e.header.shape
                 ),
             )
             .into());
         }
-        let bytes = wire_bytes(field, dtype, a)?;
-        if matches!(field, FieldId::BlockTask | FieldId::TargetTasks) {
-            ids.extend(
-                bytes
-                    .chunks_exact(4)
-                    .map(|c| u32::from_le_bytes([c[0], c[1], c[2], c[3]])),
-            );
+        scalars.insert(field.name().to_string(), file.read(e)?);
+    }
+    let kind = kind(&scalars)?;
+    let params = params(&scalars)?;
+
+    // The payload layout: the arrays in canonical order, each at the next aligned offset.
+    let mut slots = Vec::new();
+    let mut end = 0usize;
+    for (field, dtype) in ARRAY_FIELDS {
+        let Some(e) = entry(field.name()) else {
+            continue;
+        };
+        let shape = &e.header.shape;
+        if shape.len() > amf_bridge::wire::MAX_NDIM {
+            return Err(bad(
+                ErrorCode::BadShape,
+                field,
+                format!("{} has {} dimensions; at most 3", field.name(), shape.len()),
+            )
+            .into());
         }
-        if field == FieldId::TaskCounts {
-            n_task_counts = Some(a.shape.iter().product::<usize>() as u32);
+        let nbytes = e
+            .header
+            .count()
+            .ok()
+            .and_then(|n| n.checked_mul(dtype.size() as usize))
+            .filter(|&n| n as u64 <= config.limits.max_request_bytes)
+            .ok_or_else(|| NpzError::TooLarge {
+                path: input.display().to_string(),
+                limit: config.limits.max_request_bytes,
+            })?;
+        let offset = end.next_multiple_of(SECTION_ALIGN as usize);
+        end = offset + nbytes;
+        slots.push(Slot {
+            field,
+            dtype,
+            entry: e.clone(),
+            offset,
+            nbytes,
+        });
+    }
+    if end as u64 > config.limits.max_request_bytes {
+        return Err(NpzError::TooLarge {
+            path: input.display().to_string(),
+            limit: config.limits.max_request_bytes,
         }
-        // Pool and GP requests: T is the first dimension of the pool embeddings / features.
-        if matches!(
-            (kind, field),
-            (RequestKind::Pool, FieldId::PoolEmbeddings) | (RequestKind::Gp, FieldId::TaskFeatures)
-        ) {
-            n_pool_tasks = a.shape.first().map(|&t| t as u32);
+        .into());
+    }
+    let mut payload = vec![0u64; end.div_ceil(8).max(1)];
+    let bytes: &mut [u8] = bytemuck::cast_slice_mut(&mut payload);
+    let mut sections = [<SectionEntry as bytemuck::Zeroable>::zeroed(); MAX_SECTIONS];
+    for (slot, section) in slots.iter().zip(sections.iter_mut()) {
+        let dst = &mut bytes[slot.offset..slot.offset + slot.nbytes];
+        if slot.stored_as_wire() {
+            file.read_data_into(&slot.entry, dst)?;
+        } else {
+            let array = file.read(&slot.entry)?;
+            dst.copy_from_slice(&wire_bytes(slot.field, slot.dtype, &array)?);
         }
-        writer.push_bytes(field, dtype, &a.shape, &bytes);
+        let mut shape = [0u64; amf_bridge::wire::MAX_NDIM];
+        for (d, &s) in shape.iter_mut().zip(&slot.entry.header.shape) {
+            *d = s as u64;
+        }
+        *section = SectionEntry {
+            field: slot.field.code(),
+            dtype: slot.dtype.code(),
+            ndim: slot.entry.header.shape.len() as u32,
+            reserved: 0,
+            shape,
+            offset: slot.offset as u64,
+            nbytes: slot.nbytes as u64,
+        };
+    }
+
+    // n_tasks: given, else the pool's T, else the length of task_counts, else 1 + the
+    // largest task id.
+    let mut n_pool_tasks = None;
+    let mut n_task_counts = None;
+    let mut max_id: Option<u32> = None;
+    for slot in &slots {
+        let shape = &slot.entry.header.shape;
+        match (kind, slot.field) {
+            (RequestKind::Pool, FieldId::PoolEmbeddings)
+            | (RequestKind::Gp, FieldId::TaskFeatures) => {
+                n_pool_tasks = shape.first().map(|&t| t as u32);
+            }
+            (_, FieldId::TaskCounts) => {
+                n_task_counts = Some(shape.iter().product::<usize>() as u32)
+            }
+            (_, FieldId::BlockTask | FieldId::TargetTasks) => {
+                let ids: &[u32] =
+                    bytemuck::cast_slice(&bytes[slot.offset..slot.offset + slot.nbytes]);
+                max_id = max_id.max(ids.iter().copied().max());
+            }
+            _ => {}
+        }
     }
     let n_tasks = params
         .n_tasks
         .or(n_pool_tasks)
         .or(n_task_counts)
-        .unwrap_or_else(|| ids.iter().max().map_or(0, |m| m + 1));
+        .unwrap_or_else(|| max_id.map_or(0, |m| m + 1));
     let mut header = params.header(1, n_tasks);
     header.kind = kind.code();
-    kind_params(&arrays, &mut header)?;
-    header.payload_bytes = writer.payload_bytes();
-    let (payload, sections, n_sections) = writer.finish();
+    kind_params(&scalars, &mut header)?;
+    header.payload_bytes = end as u64;
     header.sections = sections;
-    header.n_sections = n_sections;
-    Ok(answer_request_guarded(
-        &header,
-        bytemuck::cast_slice(&payload),
-        config,
-    )?)
+    header.n_sections = slots.len() as u32;
+    let read_us = started.elapsed().as_secs_f64() * 1e6;
+    let answer = answer_request_guarded(&header, bytemuck::cast_slice(&payload), config)?;
+    let t = &answer.outcome.timings;
+    let timings = FileTimings {
+        read_us,
+        validate_us: t.decode_us,
+        compute_us: t.compute_us,
+    };
+    Ok((answer, timings))
 }
 
 /// Writes `outcome` as pretty JSON to `output`.
 pub fn write_json(outcome: &Answer, output: &Path) -> Result<(), OfflineError> {
-    let text = serde_json::to_string_pretty(outcome).expect("outcomes always serialise");
-    std::fs::write(output, text + "\n").map_err(|source| OfflineError::Write {
+    let write_error = |source: std::io::Error| OfflineError::Write {
         path: output.display().to_string(),
         source,
-    })
+    };
+    let file = std::fs::File::create(output).map_err(write_error)?;
+    let mut out = std::io::BufWriter::with_capacity(1 << 20, file);
+    serde_json::to_writer_pretty(&mut out, outcome)
+        .map_err(|e| write_error(std::io::Error::other(e)))?;
+    out.write_all(b"\n").map_err(write_error)?;
+    out.flush().map_err(write_error)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::config::Config;
+
+    fn npy(descr: &str, shape: &str, body: &[u8]) -> Vec<u8> {
+        let mut header =
+            format!("{{'descr': '{descr}', 'fortran_order': False, 'shape': {shape}, }}");
+        while (10 + header.len() + 1) % 64 != 0 {
+            header.push(' ');
+        }
+        header.push('\n');
+        let mut out = b"\x93NUMPY\x01\x00".to_vec();
+        out.extend_from_slice(&(header.len() as u16).to_le_bytes());
+        out.extend_from_slice(header.as_bytes());
+        out.extend_from_slice(body);
+        out
+    }
+
+    fn write_npz(path: &Path, entries: &[(&str, Vec<u8>)]) {
+        let file = std::fs::File::create(path).unwrap();
+        let mut zip = zip::ZipWriter::new(file);
+        let options = zip::write::SimpleFileOptions::default()
+            .compression_method(zip::CompressionMethod::Stored);
+        for (name, bytes) in entries {
+            zip.start_file(format!("{name}.npy"), options).unwrap();
+            zip.write_all(bytes).unwrap();
+        }
+        zip.finish().unwrap();
+    }
+
+    /// The same request stored in the wire dtypes (read straight into the payload) and in
+    /// float64 / int64 (converted on the way) gets the same answer; an id that does not fit
+    /// 32 bits is refused naming the field.
+    #[test]
+    fn wire_dtypes_and_converted_dtypes_answer_alike() {
+        let dir = std::env::temp_dir().join(format!("amf-offline-test-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let (n, r, d) = (7usize, 4usize, 3usize);
+        let targets: Vec<f64> = (0..n * d)
+            .map(|i| ((i * 7 % 11) as f64 - 5.0) / 4.0)
+            .collect();
+        let cands: Vec<f64> = (0..r * d)
+            .map(|i| ((i * 5 % 13) as f64 - 6.0) / 3.0)
+            .collect();
+        let blocks: Vec<u64> = vec![0, 0, 1, 2];
+        let tasks: Vec<u64> = vec![1, 0, 1];
+        let f32s =
+            |v: &[f64]| -> Vec<u8> { v.iter().flat_map(|&x| (x as f32).to_le_bytes()).collect() };
+        let f64s = |v: &[f64]| -> Vec<u8> { v.iter().flat_map(|&x| x.to_le_bytes()).collect() };
+        let u32s =
+            |v: &[u64]| -> Vec<u8> { v.iter().flat_map(|&x| (x as u32).to_le_bytes()).collect() };
+        let i64s =
+            |v: &[u64]| -> Vec<u8> { v.iter().flat_map(|&x| (x as i64).to_le_bytes()).collect() };
+        let objective: Vec<u8> = "vtl"
+            .chars()
+            .flat_map(|c| (c as u32).to_le_bytes())
+            .collect();
+        let batch = 2i64.to_le_bytes().to_vec();
+        let common = |targets: Vec<u8>, t: &str, cands: Vec<u8>, ids: [Vec<u8>; 2], i: &str| {
+            vec![
+                ("targets", npy(t, &format!("({n}, {d})"), &targets)),
+                ("candidates", npy(t, &format!("({r}, {d})"), &cands)),
+                ("candidate_block", npy(i, &format!("({r},)"), &ids[0])),
+                ("block_task", npy(i, "(3,)", &ids[1])),
+                ("objective", npy("<U3", "()", &objective)),
+                ("batch_size", npy("<i8", "()", &batch)),
+            ]
+        };
+        let wire = dir.join("wire.npz");
+        write_npz(
+            &wire,
+            &common(
+                f32s(&targets),
+                "<f4",
+                f32s(&cands),
+                [u32s(&blocks), u32s(&tasks)],
+                "<u4",
+            ),
+        );
+        let wide = dir.join("wide.npz");
+        // float64 values that are exact in float32, so both files hold the same request.
+        let round = |v: &[f64]| -> Vec<f64> { v.iter().map(|&x| f64::from(x as f32)).collect() };
+        write_npz(
+            &wide,
+            &common(
+                f64s(&round(&targets)),
+                "<f8",
+                f64s(&round(&cands)),
+                [i64s(&blocks), i64s(&tasks)],
+                "<i8",
+            ),
+        );
+        let config = Config::default().handler();
+        let (a, ta) = rank_file_timed(&wire, &config).unwrap();
+        let (b, _) = rank_file_timed(&wide, &config).unwrap();
+        assert_eq!(a.outcome.ranking, b.outcome.ranking);
+        assert_eq!(a.outcome.picks, b.outcome.picks);
+        assert_eq!(a.outcome.picks.len(), 2);
+        assert!(ta.read_us > 0.0 && ta.validate_us > 0.0 && ta.compute_us > 0.0);
+
+        let mut bad_ids = tasks.clone();
+        bad_ids[1] = 1 << 40;
+        let bad = dir.join("bad.npz");
+        write_npz(
+            &bad,
+            &common(
+                f64s(&targets),
+                "<f8",
+                f64s(&cands),
+                [i64s(&blocks), i64s(&bad_ids)],
+                "<i8",
+            ),
+        );
+        let err = rank_file(&bad, &config).unwrap_err().to_string();
+        assert!(err.contains("block_task[1]"), "{err}");
+        std::fs::remove_dir_all(dir).unwrap();
+    }
 }

@@ -1,0 +1,190 @@
+"""The offline mode's cost beyond its compute: ``amf-selector rank`` on activeft's problem.
+
+The request is activeft's problem of ``benches/activeft_comparison.py`` (10,000 one-row
+candidate blocks, d = 512, 1,000 targets, ``vtl``, 10 picks, kernel x^T x', noise 0.01),
+written by ``amf_selector.save_request`` (float32 rows, uint32 ids: 22.6 MB). Each run is a
+fresh ``amf-selector rank --input request.npz --output ranking.json --timings`` process,
+timed from spawn to exit; the process prints its own phases (``--timings``: reading the file
+into the request payload, validation, compute, writing the JSON, and the total since it
+entered ``main``). Beside them, in the same run, ``amf-selector --version`` processes give
+the cost of starting and ending the process alone.
+
+    beyond compute = process wall time - compute
+
+split into process start and exit (wall - time in ``main``), reading, validation, writing and
+the rest (configuration, argument parsing). Runs are interleaved (version, rank, version, ...)
+so that load changes hit both alike. Run::
+
+    .venv/bin/python benches/offline_rank.py --repeats 15   # -> benches/results/offline_rank.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import _harness as h  # noqa: E402
+from activeft_comparison import BATCH, make_problem  # noqa: E402
+
+import amf_selector  # noqa: E402
+
+
+def write_request(path: Path, seed: int) -> int:
+    """Write activeft's problem as an offline request.
+
+    Parameters
+    ----------
+    path : Path
+        The ``.npz`` to write.
+    seed : int
+        Seed of the problem.
+
+    Returns
+    -------
+    int
+        Size of the file in bytes.
+    """
+    candidates, targets = make_problem(seed)
+    n = candidates.shape[0]
+    ids = np.arange(n, dtype=np.uint32)
+    amf_selector.save_request(
+        path,
+        objective="vtl",
+        noise_var=0.01,
+        prior_var=1.0,
+        normalize=False,
+        batch_size=BATCH,
+        n_tasks=n,
+        targets=targets,
+        candidates=candidates,
+        candidate_block=ids,
+        block_task=ids,
+    )
+    return path.stat().st_size
+
+
+def timed(cmd: list[str]) -> tuple[float, str]:
+    """Run ``cmd`` to completion and return its wall time and stderr.
+
+    Parameters
+    ----------
+    cmd : list of str
+        The command.
+
+    Returns
+    -------
+    tuple
+        Seconds from spawn to exit, and the standard error text.
+    """
+    started = time.perf_counter()
+    proc = subprocess.run(cmd, capture_output=True, text=True, check=False)
+    wall = time.perf_counter() - started
+    if proc.returncode != 0:
+        raise SystemExit(f"{cmd[1]} failed ({proc.returncode}): {proc.stderr}")
+    return wall, proc.stderr
+
+
+def main() -> None:
+    """Run the interleaved processes, print the table and write the JSON."""
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--binary", type=Path, default=h.DEFAULT_BINARY)
+    ap.add_argument("--repeats", type=int, default=15)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--out", type=Path, default=h.ROOT / "benches/results/offline_rank.json")
+    args = ap.parse_args()
+
+    load_start = h.load_average()
+    runs: list[dict[str, float]] = []
+    version_s: list[float] = []
+    picks: list[int] = []
+    with tempfile.TemporaryDirectory() as tmp:
+        npz = Path(tmp) / "request.npz"
+        size = write_request(npz, args.seed)
+        out = Path(tmp) / "ranking.json"
+        rank = [str(args.binary), "rank", "--input", str(npz), "--output", str(out), "--timings"]
+        timed(rank)  # warm-up: the file and the binary into the page cache
+        for _ in range(args.repeats):
+            version_s.append(timed([str(args.binary), "--version"])[0])
+            wall, err = timed(rank)
+            phases = json.loads(err.strip().splitlines()[-1])
+            run = {k: v / 1e6 for k, v in phases.items()}
+            run["wall"] = wall
+            run["beyond_compute"] = wall - run["compute_us"]
+            runs.append(run)
+            picks = json.loads(out.read_text())["picks"]
+            print(
+                f"  wall {wall * 1e3:.1f} ms, compute {run['compute_us'] * 1e3:.1f} ms, beyond "
+                f"{run['beyond_compute'] * 1e3:.1f} ms (load {h.load_average()})",
+                file=sys.stderr,
+            )
+
+    def med(key: str) -> float:
+        return statistics.median(r[key] for r in runs)
+
+    version = statistics.median(version_s)
+    start_exit = statistics.median(r["wall"] - r["main_us"] for r in runs)
+    rest = statistics.median(
+        r["main_us"] - r["read_us"] - r["validate_us"] - r["compute_us"] - r["write_us"]
+        for r in runs
+    )
+    summary = {
+        "wall": med("wall"),
+        "compute": med("compute_us"),
+        "beyond_compute": med("beyond_compute"),
+        "process_start_and_exit": start_exit,
+        "read": med("read_us"),
+        "validate": med("validate_us"),
+        "write": med("write_us"),
+        "rest_of_main": rest,
+        "version_process": version,
+    }
+    doc: dict[str, Any] = {
+        "benchmark": "offline_rank",
+        "command": "python benches/offline_rank.py " + " ".join(sys.argv[1:]),
+        "request": {
+            "problem": "activeft's (benches/activeft_comparison.py)",
+            "objective": "vtl",
+            "batch": BATCH,
+            "file_bytes": size,
+        },
+        "machine": h.machine(),
+        "load_average_start": load_start,
+        "load_average_end": h.load_average(),
+        "median_seconds": summary,
+        "runs": runs,
+        "version_seconds": version_s,
+        "picks": picks,
+        "target_beyond_compute_seconds": 0.030,
+    }
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(doc, indent=2) + "\n")
+
+    print(f"\n### amf-selector rank, {size / 1e6:.1f} MB npz (load {load_start} -> {h.load_average()})\n")
+    print("| phase | median (ms) |")
+    print("|---|---:|")
+    for key, label in [
+        ("wall", "process, spawn to exit"),
+        ("compute", "compute (engine)"),
+        ("beyond_compute", "**beyond compute**"),
+        ("process_start_and_exit", "of which: process start and exit"),
+        ("read", "of which: reading the npz into the payload"),
+        ("validate", "of which: validation"),
+        ("write", "of which: writing the JSON"),
+        ("rest_of_main", "of which: configuration, arguments"),
+        ("version_process", "`amf-selector --version`, spawn to exit"),
+    ]:
+        print(f"| {label} | {summary[key] * 1e3:.1f} |")
+
+
+if __name__ == "__main__":
+    main()
