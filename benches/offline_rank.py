@@ -12,8 +12,12 @@ the cost of starting and ending the process alone.
     beyond compute = process wall time - compute
 
 split into process start and exit (wall - time in ``main``), reading, validation, writing and
-the rest (configuration, argument parsing). Runs are interleaved (version, rank, version, ...)
-so that load changes hit both alike. Run::
+the rest (configuration, argument parsing). Each process's CPU time (user + system, from
+``getrusage``) is recorded beside its wall time: on a loaded machine the wall time is mostly
+waiting, the CPU time is the work. With ``--baseline-binary`` (e.g. a build of an earlier
+commit) its ``rank`` runs on the same file in the same loop, its compute taken from the
+``timings`` of its JSON answer. Runs are interleaved (version, rank, baseline, version, ...)
+so that load changes hit all alike. Run::
 
     .venv/bin/python benches/offline_rank.py --repeats 15   # -> benches/results/offline_rank.json
 """
@@ -22,6 +26,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import resource
 import statistics
 import subprocess
 import sys
@@ -34,9 +39,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import _harness as h  # noqa: E402
-from activeft_comparison import BATCH, make_problem  # noqa: E402
-
 import amf_selector  # noqa: E402
+from activeft_comparison import BATCH, make_problem  # noqa: E402
 
 
 def write_request(path: Path, seed: int) -> int:
@@ -73,8 +77,14 @@ def write_request(path: Path, seed: int) -> int:
     return path.stat().st_size
 
 
-def timed(cmd: list[str]) -> tuple[float, str]:
-    """Run ``cmd`` to completion and return its wall time and stderr.
+def children_cpu() -> float:
+    """Return the CPU seconds (user + system) of this process's finished children."""
+    r = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return r.ru_utime + r.ru_stime
+
+
+def timed(cmd: list[str]) -> tuple[float, float, str]:
+    """Run ``cmd`` to completion and return its wall time, CPU time and stderr.
 
     Parameters
     ----------
@@ -84,20 +94,22 @@ def timed(cmd: list[str]) -> tuple[float, str]:
     Returns
     -------
     tuple
-        Seconds from spawn to exit, and the standard error text.
+        Seconds from spawn to exit, CPU seconds of the process, and its standard error text.
     """
+    cpu = children_cpu()
     started = time.perf_counter()
     proc = subprocess.run(cmd, capture_output=True, text=True, check=False)
     wall = time.perf_counter() - started
     if proc.returncode != 0:
         raise SystemExit(f"{cmd[1]} failed ({proc.returncode}): {proc.stderr}")
-    return wall, proc.stderr
+    return wall, children_cpu() - cpu, proc.stderr
 
 
 def main() -> None:
     """Run the interleaved processes, print the table and write the JSON."""
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--binary", type=Path, default=h.DEFAULT_BINARY)
+    ap.add_argument("--baseline-binary", type=Path, help="another amf-selector to compare")
     ap.add_argument("--repeats", type=int, default=15)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", type=Path, default=h.ROOT / "benches/results/offline_rank.json")
@@ -105,23 +117,43 @@ def main() -> None:
 
     load_start = h.load_average()
     runs: list[dict[str, float]] = []
+    baseline: list[dict[str, float]] = []
     version_s: list[float] = []
     picks: list[int] = []
+    baseline_picks: list[int] = []
     with tempfile.TemporaryDirectory() as tmp:
         npz = Path(tmp) / "request.npz"
         size = write_request(npz, args.seed)
         out = Path(tmp) / "ranking.json"
         rank = [str(args.binary), "rank", "--input", str(npz), "--output", str(out), "--timings"]
-        timed(rank)  # warm-up: the file and the binary into the page cache
+        base = None
+        if args.baseline_binary is not None:
+            base = [str(args.baseline_binary), *rank[1:-1]]
+            timed(base)
+        timed(rank)  # warm-up: the file and the binaries into the page cache
         for _ in range(args.repeats):
             version_s.append(timed([str(args.binary), "--version"])[0])
-            wall, err = timed(rank)
+            wall, cpu, err = timed(rank)
             phases = json.loads(err.strip().splitlines()[-1])
             run = {k: v / 1e6 for k, v in phases.items()}
             run["wall"] = wall
+            run["cpu"] = cpu
             run["beyond_compute"] = wall - run["compute_us"]
             runs.append(run)
             picks = json.loads(out.read_text())["picks"]
+            if base is not None:
+                b_wall, b_cpu, _ = timed(base)
+                answer = json.loads(out.read_text())
+                b_compute = answer["timings"]["compute_us"] / 1e6
+                baseline.append(
+                    {
+                        "wall": b_wall,
+                        "cpu": b_cpu,
+                        "compute": b_compute,
+                        "beyond_compute": b_wall - b_compute,
+                    }
+                )
+                baseline_picks = answer["picks"]
             print(
                 f"  wall {wall * 1e3:.1f} ms, compute {run['compute_us'] * 1e3:.1f} ms, beyond "
                 f"{run['beyond_compute'] * 1e3:.1f} ms (load {h.load_average()})",
@@ -147,7 +179,11 @@ def main() -> None:
         "write": med("write_us"),
         "rest_of_main": rest,
         "version_process": version,
+        "cpu": med("cpu"),
     }
+    base_summary = (
+        {k: statistics.median(r[k] for r in baseline) for k in baseline[0]} if baseline else None
+    )
     doc: dict[str, Any] = {
         "benchmark": "offline_rank",
         "command": "python benches/offline_rank.py " + " ".join(sys.argv[1:]),
@@ -164,12 +200,17 @@ def main() -> None:
         "runs": runs,
         "version_seconds": version_s,
         "picks": picks,
+        "baseline_binary": str(args.baseline_binary) if baseline else None,
+        "baseline_median_seconds": base_summary,
+        "baseline_runs": baseline,
+        "baseline_picks": baseline_picks if baseline else None,
         "target_beyond_compute_seconds": 0.030,
     }
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(doc, indent=2) + "\n")
 
-    print(f"\n### amf-selector rank, {size / 1e6:.1f} MB npz (load {load_start} -> {h.load_average()})\n")
+    loads = f"load {load_start} -> {h.load_average()}"
+    print(f"\n### amf-selector rank, {size / 1e6:.1f} MB npz ({loads})\n")
     print("| phase | median (ms) |")
     print("|---|---:|")
     for key, label in [
@@ -182,8 +223,15 @@ def main() -> None:
         ("write", "of which: writing the JSON"),
         ("rest_of_main", "of which: configuration, arguments"),
         ("version_process", "`amf-selector --version`, spawn to exit"),
+        ("cpu", "CPU time of the rank process (user + system)"),
     ]:
         print(f"| {label} | {summary[key] * 1e3:.1f} |")
+    if base_summary is not None:
+        print(f"\nbaseline {args.baseline_binary}:")
+        for key in ("wall", "compute", "beyond_compute", "cpu"):
+            print(f"| baseline {key} | {base_summary[key] * 1e3:.1f} |")
+        if baseline_picks != picks:
+            sys.exit("the baseline picked differently")
 
 
 if __name__ == "__main__":

@@ -487,10 +487,11 @@ fn to_c_order(data: NpyData, shape: &[usize]) -> NpyData {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
 
-    fn npy(descr: &str, fortran: bool, shape: &str, body: &[u8]) -> Vec<u8> {
+    /// An `.npy` stream (format 1.0) of `body` with this header.
+    pub(crate) fn npy(descr: &str, fortran: bool, shape: &str, body: &[u8]) -> Vec<u8> {
         let mut header = format!(
             "{{'descr': '{descr}', 'fortran_order': {}, 'shape': {shape}, }}",
             if fortran { "True" } else { "False" }
@@ -580,8 +581,8 @@ mod tests {
         std::fs::remove_file(path).unwrap();
     }
 
-    /// An archive of stored (uncompressed) entries.
-    fn stored_npz(path: &Path, entries: &[(&str, Vec<u8>)]) {
+    /// An archive of stored (uncompressed) entries, each `name.npy`.
+    pub(crate) fn stored_npz(path: &Path, entries: &[(&str, Vec<u8>)]) {
         use std::io::Write;
         let file = std::fs::File::create(path).unwrap();
         let mut zip = zip::ZipWriter::new(file);

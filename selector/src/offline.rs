@@ -514,31 +514,10 @@ pub fn write_json(outcome: &Answer, output: &Path) -> Result<(), OfflineError> {
 mod tests {
     use super::*;
     use crate::config::Config;
+    use crate::npz::tests::stored_npz;
 
     fn npy(descr: &str, shape: &str, body: &[u8]) -> Vec<u8> {
-        let mut header =
-            format!("{{'descr': '{descr}', 'fortran_order': False, 'shape': {shape}, }}");
-        while (10 + header.len() + 1) % 64 != 0 {
-            header.push(' ');
-        }
-        header.push('\n');
-        let mut out = b"\x93NUMPY\x01\x00".to_vec();
-        out.extend_from_slice(&(header.len() as u16).to_le_bytes());
-        out.extend_from_slice(header.as_bytes());
-        out.extend_from_slice(body);
-        out
-    }
-
-    fn write_npz(path: &Path, entries: &[(&str, Vec<u8>)]) {
-        let file = std::fs::File::create(path).unwrap();
-        let mut zip = zip::ZipWriter::new(file);
-        let options = zip::write::SimpleFileOptions::default()
-            .compression_method(zip::CompressionMethod::Stored);
-        for (name, bytes) in entries {
-            zip.start_file(format!("{name}.npy"), options).unwrap();
-            zip.write_all(bytes).unwrap();
-        }
-        zip.finish().unwrap();
+        crate::npz::tests::npy(descr, false, shape, body)
     }
 
     /// The same request stored in the wire dtypes (read straight into the payload) and in
@@ -580,7 +559,7 @@ mod tests {
             ]
         };
         let wire = dir.join("wire.npz");
-        write_npz(
+        stored_npz(
             &wire,
             &common(
                 f32s(&targets),
@@ -593,7 +572,7 @@ mod tests {
         let wide = dir.join("wide.npz");
         // float64 values that are exact in float32, so both files hold the same request.
         let round = |v: &[f64]| -> Vec<f64> { v.iter().map(|&x| f64::from(x as f32)).collect() };
-        write_npz(
+        stored_npz(
             &wide,
             &common(
                 f64s(&round(&targets)),
@@ -614,7 +593,7 @@ mod tests {
         let mut bad_ids = tasks.clone();
         bad_ids[1] = 1 << 40;
         let bad = dir.join("bad.npz");
-        write_npz(
+        stored_npz(
             &bad,
             &common(
                 f64s(&targets),
