@@ -10,32 +10,45 @@
 //! each panel (f32 or f64), streamed in chunks over the cores. No N×N, N×R or transformed N×d
 //! matrix is ever formed.
 //!
-//! Modules, one job each:
-//! - `options`: [`EngineOptions`], how the engine may use the machine (threads, exact
-//!   budget);
-//! - `problem`: the request prepared for computation (block ranges, ω, scale, parallelism,
-//!   plan);
-//! - `plan`: cost model (weight vs function space), precision, panels; [`Tuning`];
-//! - `kernel`: κ and the f32 → scaled f64 feature columns;
-//! - `dense`: padded column-major buffers as faer views; `elem`: f32/f64 behind one trait;
-//! - `lanes`: vectorised f32-row and f64 dot products (AVX2+FMA when the CPU has it);
-//! - `posterior`: P⁻¹ in weight space (d×d Cholesky, rank-m updates) or function space
-//!   (kernel-matrix Cholesky, bordering);
-//! - `variances`: v_a of every target, once;
-//! - `candidates`: per step and panel, Ŵ_b and the blocks' own variances;
-//! - `cross`: the streamed target × panel GEMMs and the per-block gain reductions;
-//! - `gains`: per-step gains of `amf`, `vtl`, `uncertainty`, and what a pick changes;
-//! - `moment`: `vtl` through the target second moment when N > d;
-//! - `single`: `vtl` over one-row blocks, updated by rank one between greedy steps;
-//! - `sampling`: beyond the exact budget, a weighted task-stratified sample of the targets;
-//! - `scores`: block gains → task scores, ranking order and tie-breaks;
-//! - `greedy`: the greedy batch, and the `uniform` and `rebalance` policies;
-//! - `rng`: SplitMix64 for `uniform`;
-//! - `diagnostics`: per-task posterior variance of the targets;
-//! - `parallel`: chunked work over scoped threads, claimed dynamically, combined in order;
-//! - `cpu`: the vector-state fix-up after faer's GEMM kernels;
-//! - `profile`: per-phase time and flops ([`Profile`]);
-//! - `bench`: hidden hooks for the criterion micro-benchmarks (not a stable API).
+//! Modules, one job each, bottom of the stack first: each module imports only modules listed
+//! before it (`tests/python/test_docs.py` checks this map against the `use` lines), and this
+//! file sits on top of all of them.
+//!
+//! 1. Foundations, no engine imports:
+//!    - `error`: [`EngineError`], an error naming the request field it is about;
+//!    - `dense`: padded column-major buffers as faer views;
+//!    - `cpu`: the vector-state fix-up after faer's GEMM kernels;
+//!    - `rng`: SplitMix64 for `uniform` and the sampling offsets;
+//!    - `diagnostics`: per-task posterior variance of the targets.
+//! 2. Building blocks:
+//!    - `elem`: f32/f64 behind one trait;
+//!    - `lanes`: vectorised f32-row and f64 dot products (AVX2+FMA when the CPU has it);
+//!    - `kernel`: κ and the f32 → scaled f64 feature columns;
+//!    - `parallel`: chunked work over scoped threads, claimed dynamically, combined in order.
+//! 3. The posterior and how to compute with it:
+//!    - `posterior`: P⁻¹ in weight space (d×d Cholesky, rank-m updates) or function space
+//!      (kernel-matrix Cholesky, bordering);
+//!    - `plan`: cost model (weight vs function space), precision, panels; [`Tuning`];
+//!    - `options`: [`EngineOptions`], how the engine may use the machine (threads, exact
+//!      budget);
+//!    - `profile`: per-phase time and flops ([`Profile`]).
+//! 4. Prepared inputs:
+//!    - `problem`: the request prepared for computation (block ranges, ω, scale,
+//!      parallelism, plan);
+//!    - `session`: the posterior of a stateful session ([`SessionPosterior`]).
+//! 5. The phases of one greedy step:
+//!    - `candidates`: per step and panel, Ŵ_b and the blocks' own variances;
+//!    - `sampling`: beyond the exact budget, a weighted task-stratified sample of the targets;
+//!    - `cross`: the streamed target × panel GEMMs and the per-block gain reductions;
+//!    - `moment`: `vtl` through the target second moment when N > d;
+//!    - `variances`: v_a of every target, once;
+//!    - `scores`: block gains → task scores, ranking order and tie-breaks;
+//!    - `gains`: per-step gains of `amf`, `vtl`, `uncertainty`, and what a pick changes.
+//! 6. Batches:
+//!    - `greedy`: the greedy batch, and the `uniform` and `rebalance` policies;
+//!    - `single`: `vtl` over one-row blocks, updated by rank one between greedy steps.
+//! 7. Hooks: `bench`, hidden entry points for the criterion micro-benchmarks (not a stable
+//!    API; it may import any layer).
 
 #[doc(hidden)]
 pub mod bench;
