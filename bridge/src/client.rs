@@ -55,51 +55,80 @@ impl Default for ClientOptions {
 /// What can go wrong between sending a request and reading its answer.
 #[derive(Debug, thiserror::Error)]
 pub enum ClientError {
+    /// iceoryx2 could not create this process's node.
     #[error("could not create an iceoryx2 node: {0}")]
     Node(String),
+    /// iceoryx2's state directory is unsafe (see [`StateDirError`]).
     #[error(transparent)]
     StateDir(#[from] StateDirError),
+    /// The instance's services could not be opened (usually: no selector is serving it).
     #[error(transparent)]
     Open(#[from] OpenError),
+    /// The request's shared memory could not be loaned.
     #[error("could not loan {bytes} bytes of shared memory for the request: {detail}")]
-    Loan { bytes: usize, detail: String },
+    Loan {
+        /// Bytes asked for.
+        bytes: usize,
+        /// iceoryx2's reason.
+        detail: String,
+    },
+    /// Shared memory cannot hold the request (checked before the loan, to avoid SIGBUS).
     #[error(
         "{dir} has {free_mib} MiB free but the request needs {need_mib} MiB of shared memory; \
          writing it would kill this process with SIGBUS. Enlarge {dir} (e.g. `docker run \
          --shm-size=2g`, or `mount -o remount,size=2G {dir}`) or send smaller requests"
     )]
     ShmFull {
+        /// The directory whose free space was checked.
         dir: String,
+        /// Its free space, MiB.
         free_mib: u64,
+        /// What the request needs, MiB.
         need_mib: u64,
     },
+    /// iceoryx2 refused to send the request or its notification.
     #[error("could not send the request: {0}")]
     Send(String),
+    /// No answer within the client's timeout, while the selector still looked alive.
     #[error(
         "no answer to request {request_id:#x} within {waited:?}; is the selector still running?"
     )]
-    Timeout { request_id: u64, waited: Duration },
+    Timeout {
+        /// The request's id.
+        request_id: u64,
+        /// How long the client waited.
+        waited: Duration,
+    },
+    /// The selector died or stopped while the request was pending (or before it was sent).
     #[error(
         "the selector of instance {instance:?} went away ({detail}); request {request_id:#x} \
          was not answered. The next call reconnects as soon as a selector serves {instance:?} \
          again (waiting up to connect_timeout)"
     )]
     SelectorGone {
+        /// The instance name.
         instance: String,
+        /// The request that was not answered.
         request_id: u64,
+        /// How its absence was noticed.
         detail: String,
     },
+    /// The selector answered with an error status (the field and limit are in it).
     #[error("the selector rejected the request: {0}")]
     Rejected(WireError),
+    /// The answer could not be decoded.
     #[error("the selector's answer is malformed: {0}")]
     Protocol(WireError),
+    /// Waiting on the response event failed.
     #[error("waiting for the answer failed: {0}")]
     Wait(String),
 }
 
 /// A raw answer: header and payload words.
 pub struct RawResponse {
+    /// The response header.
     pub header: ResponseHeader,
+    /// The response payload, copied out of shared memory.
     pub payload: Vec<u64>,
 }
 

@@ -158,6 +158,7 @@ pub struct SessionOpenView<'a> {
     pub noise_var: f64,
     /// σ_p² (> 0; the header's 0 selects the configured default).
     pub prior_var: f64,
+    /// How κ is fixed for the session's life.
     pub kappa: KappaSource<'a>,
 }
 

@@ -7,12 +7,16 @@ use crate::wire::{ErrorCode, FieldId};
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
 #[error("{} ({}): {message}", code.name(), field.name())]
 pub struct WireError {
+    /// What kind of failure.
     pub code: ErrorCode,
+    /// The request field (or header parameter) it is about.
     pub field: FieldId,
+    /// Human-readable detail naming the value and the limit.
     pub message: String,
 }
 
 impl WireError {
+    /// An error with `code` about `field`.
     pub fn new(code: ErrorCode, field: FieldId, message: impl Into<String>) -> Self {
         Self {
             code,

@@ -16,7 +16,9 @@ use crate::wire::*;
 /// One field of a `#[repr(C)]` struct.
 #[derive(Debug, Clone, Serialize)]
 pub struct FieldLayout {
+    /// Field name, as in the Rust struct.
     pub name: &'static str,
+    /// Byte offset from the start of the struct.
     pub offset: usize,
     /// Element type: `u8`, `u32`, `u64`, `f64` or the name of another struct.
     pub r#type: &'static str,
@@ -29,29 +31,46 @@ pub struct FieldLayout {
 pub struct StructLayout {
     /// The iceoryx2 type name, which the Python mirror's `type_name()` must return.
     pub type_name: &'static str,
+    /// `size_of` the struct, bytes.
     pub size: usize,
+    /// `align_of` the struct, bytes.
     pub align: usize,
+    /// Every field, in declaration order.
     pub fields: Vec<FieldLayout>,
 }
 
 /// Everything a client in another language needs to speak the protocol.
 #[derive(Debug, Clone, Serialize)]
 pub struct WireLayout {
+    /// [`PROTOCOL_VERSION`].
     pub protocol_version: u32,
+    /// [`REQUEST_MAGIC`].
     pub request_magic: u32,
+    /// [`RESPONSE_MAGIC`].
     pub response_magic: u32,
+    /// [`MAX_SECTIONS`].
     pub max_sections: usize,
+    /// [`MAX_NDIM`].
     pub max_ndim: usize,
+    /// [`SECTION_ALIGN`].
     pub section_align: u64,
+    /// [`MESSAGE_CAPACITY`].
     pub message_capacity: usize,
     /// Payload element type of both directions (`u64` words).
     pub payload_element: &'static str,
+    /// The `#[repr(C)]` structs by Rust name.
     pub structs: BTreeMap<&'static str, StructLayout>,
+    /// [`DType`] codes by name.
     pub dtypes: BTreeMap<&'static str, u32>,
+    /// [`FieldId`] codes by name.
     pub fields: BTreeMap<&'static str, u32>,
+    /// [`ErrorCode`] codes by name.
     pub error_codes: BTreeMap<&'static str, u32>,
+    /// Objective codes by name (header field `objective`).
     pub objectives: BTreeMap<&'static str, u32>,
+    /// [`RequestKind`] codes by name (header field `kind`).
     pub kinds: BTreeMap<&'static str, u32>,
+    /// Compute-mode codes by name (response header field `mode`).
     pub modes: BTreeMap<&'static str, u32>,
     /// GP kernel profiles (header field `kernel`).
     pub kernels: BTreeMap<&'static str, u32>,

@@ -8,6 +8,10 @@
 //! The bridge does no linear algebra: it turns a payload into typed borrowed views
 //! ([`view::RankRequestView`]) and an engine answer ([`outcome::RankOutcome`]) back into a
 //! response.
+//!
+//! The meaning of every field is in the repository's `docs/design.md` (§3, the wire contract).
+
+#![deny(missing_docs)]
 
 pub mod client;
 pub mod decode;

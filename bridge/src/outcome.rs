@@ -5,13 +5,16 @@ use serde::{Deserialize, Serialize};
 /// One ranked task and its score at the first greedy step.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct RankedTask {
+    /// Task id.
     pub task: u32,
+    /// Its score (nats for `amf`; 0 for `uniform`; −count for `rebalance`).
     pub score: f64,
 }
 
 /// Per-task diagnostics, one entry per task id `0..n_tasks`.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct TaskDiagnostics {
+    /// Task id.
     pub task: u32,
     /// Mean posterior variance (before any pick) of the task's target rows; NaN if it has none
     /// or the request carried no `target_tasks`.
@@ -35,16 +38,20 @@ pub enum ComputeMode {
 }
 
 impl ComputeMode {
+    /// Every mode.
     pub const ALL: [ComputeMode; 2] = [ComputeMode::Exact, ComputeMode::Sampled];
+    /// The wire code (response header field `mode`).
     pub fn code(self) -> u32 {
         match self {
             ComputeMode::Exact => 0,
             ComputeMode::Sampled => 1,
         }
     }
+    /// The mode with wire code `code`, if any.
     pub fn from_code(code: u32) -> Option<Self> {
         Self::ALL.into_iter().find(|m| m.code() == code)
     }
+    /// The lowercase name used in JSON and the Python client.
     pub fn name(self) -> &'static str {
         match self {
             ComputeMode::Exact => "exact",
@@ -57,8 +64,9 @@ impl ComputeMode {
 /// stable the top pick is.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct SamplingSummary {
-    /// Target rows drawn (with repeats), and the request's target rows.
+    /// Target rows drawn (with repeats).
     pub sampled_targets: u64,
+    /// The request's target rows.
     pub total_targets: u64,
     /// Standard error of each ranked task's score, in ranking order (0 for a task whose
     /// estimate has no sampling error).
@@ -86,11 +94,14 @@ pub struct RankOutcome {
     pub ranking: Vec<RankedTask>,
     /// The batch of `batch_size` tasks to request, in pick order.
     pub picks: Vec<u32>,
+    /// Per-task diagnostics, one entry per task id `0..n_tasks`.
     pub diagnostics: Vec<TaskDiagnostics>,
+    /// Exact, or sampled beyond the exact budget.
     pub mode: ComputeMode,
     /// Present exactly when `mode` is [`ComputeMode::Sampled`].
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub sampling: Option<SamplingSummary>,
+    /// Time of each phase.
     pub timings: Timings,
 }
 
@@ -100,6 +111,7 @@ pub struct RankOutcome {
 /// `feature_rank` where present.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Answer {
+    /// The ranking.
     #[serde(flatten)]
     pub outcome: RankOutcome,
     /// GP requests: the largest residual diagonal of the pivoted Cholesky factorisation of the

@@ -8,12 +8,16 @@ use crate::wire::{FieldId, RequestHeader, RequestKind, PROTOCOL_VERSION, REQUEST
 /// A row-major `rows × cols` f32 matrix.
 #[derive(Debug, Clone, PartialEq)]
 pub struct OwnedMatrix {
+    /// Row-major elements, `rows × cols` of them.
     pub data: Vec<f32>,
+    /// Number of rows.
     pub rows: usize,
+    /// Number of columns.
     pub cols: usize,
 }
 
 impl OwnedMatrix {
+    /// A matrix from row-major `data`; panics unless `data.len() == rows × cols`.
     pub fn new(data: Vec<f32>, rows: usize, cols: usize) -> Self {
         assert_eq!(
             data.len(),
@@ -27,11 +31,17 @@ impl OwnedMatrix {
 /// Scalar parameters as a client states them; `None` leaves the choice to the selector.
 #[derive(Debug, Clone, PartialEq)]
 pub struct RequestParams {
+    /// The objective.
     pub objective: Objective,
+    /// ρ²; `None`: the selector's default.
     pub noise_var: Option<f64>,
+    /// σ_p²; `None`: the selector's default.
     pub prior_var: Option<f64>,
+    /// Normalise the kernel by the mean squared target norm.
     pub normalize: bool,
+    /// Number of picks B (0 reads as 1).
     pub batch_size: u32,
+    /// Seed of `uniform` and of the sampling offsets.
     pub seed: u64,
     /// `None`: one more than the largest task id in `block_task`/`target_tasks`, or the length
     /// of `task_counts`.
@@ -74,15 +84,25 @@ impl RequestParams {
 /// The generic request of DESIGN.md §3 with owned arrays.
 #[derive(Debug, Clone, PartialEq)]
 pub struct RankRequest {
+    /// `f32[n_D, d]`: states already demonstrated.
     pub conditioning: Option<OwnedMatrix>,
+    /// `f32[N, d]`: target-occupancy rows.
     pub targets: OwnedMatrix,
+    /// `f32[N]`: ω ≥ 0 (`None`: uniform).
     pub target_weights: Option<Vec<f32>>,
+    /// `u32[N]`: the task of each target row.
     pub target_tasks: Option<Vec<u32>>,
+    /// `f32[R, d]`: rows of all candidate blocks, stacked.
     pub candidates: OwnedMatrix,
+    /// `u32[R]`: block of each candidate row (non-decreasing).
     pub candidate_block: Vec<u32>,
+    /// `u32[K]`: task of each block.
     pub block_task: Vec<u32>,
+    /// `f32[K]`: weight of each block within its task (`None`: 1).
     pub block_weight: Option<Vec<f32>>,
+    /// `u32[T]`: demonstrations per task so far (for `rebalance`).
     pub task_counts: Option<Vec<u32>>,
+    /// Scalar parameters.
     pub params: RequestParams,
 }
 
@@ -180,6 +200,7 @@ pub struct PoolOptions {
 /// The kernel options of a GP request; `None` leaves the choice to the selector.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct GpOptions {
+    /// Radial profile of both factors.
     pub kernel: Kernel,
     /// ℓ_s (default [`crate::view::DEFAULT_STATE_LENGTHSCALE`]).
     pub state_lengthscale: Option<f64>,
@@ -237,13 +258,16 @@ pub struct PoolRequest {
     pub pool_embeddings: Vec<f32>,
     /// `[T, S, d]`.
     pub pool_shape: [usize; 3],
+    /// Trajectories of the pool states and their log-likelihoods.
     pub trajectories: TrajectoryArrays,
     /// `f32[n_D, d]`; `None`: the default (every pool state with its own trajectory's task);
     /// zero rows: explicitly empty.
     pub conditioning: Option<OwnedMatrix>,
+    /// `u32[T]`: demonstrations per task so far.
     pub task_counts: Option<Vec<u32>>,
     /// `n_tasks` is ignored: it is `pool_shape[0]`.
     pub params: RequestParams,
+    /// Importance-weight options.
     pub pool: PoolOptions,
 }
 
@@ -278,13 +302,17 @@ pub struct GpRequest {
     pub pool_states: OwnedMatrix,
     /// `f32[T, d_c]`.
     pub task_features: OwnedMatrix,
+    /// Trajectories of the pool states and their log-likelihoods.
     pub trajectories: TrajectoryArrays,
     /// `(f32[n_D, d_s], u32[n_D])`; `None`: the default pairing; zero rows: explicitly empty.
     pub conditioning: Option<(OwnedMatrix, Vec<u32>)>,
+    /// `u32[T]`: demonstrations per task so far.
     pub task_counts: Option<Vec<u32>>,
     /// `n_tasks` is ignored (it is `task_features.rows`), and so is `normalize`.
     pub params: RequestParams,
+    /// Importance-weight options.
     pub pool: PoolOptions,
+    /// Kernel options.
     pub gp: GpOptions,
 }
 
@@ -338,8 +366,11 @@ pub enum SessionKappa {
 pub struct SessionOpenRequest {
     /// `f32[n_D, d]`: the first rows (zero rows allowed: the shape still fixes d).
     pub conditioning: OwnedMatrix,
+    /// How κ is fixed for the session's life.
     pub kappa: SessionKappa,
+    /// ρ²; `None`: the selector's default.
     pub noise_var: Option<f64>,
+    /// σ_p²; `None`: the selector's default.
     pub prior_var: Option<f64>,
 }
 

@@ -125,9 +125,13 @@ fn encode_with(
 /// `session_close`: the values it had when it was closed).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct SessionInfo {
+    /// The session's id.
     pub session_id: u64,
+    /// Its kernel normaliser κ, fixed at open.
     pub kappa: f64,
+    /// Conditioning rows it holds.
     pub rows: u64,
+    /// Bytes its posterior takes.
     pub bytes: u64,
 }
 

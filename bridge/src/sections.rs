@@ -15,6 +15,7 @@ pub struct SectionWriter {
 }
 
 impl SectionWriter {
+    /// An empty payload.
     pub fn new() -> Self {
         Self::default()
     }
@@ -44,14 +45,17 @@ impl SectionWriter {
         });
     }
 
+    /// Appends an `f32` array with `shape`.
     pub fn push_f32(&mut self, field: FieldId, shape: &[usize], data: &[f32]) {
         self.push_bytes(field, DType::F32, shape, bytemuck::cast_slice(data));
     }
 
+    /// Appends a `u32` array with `shape`.
     pub fn push_u32(&mut self, field: FieldId, shape: &[usize], data: &[u32]) {
         self.push_bytes(field, DType::U32, shape, bytemuck::cast_slice(data));
     }
 
+    /// Appends an `f64` array with `shape`.
     pub fn push_f64(&mut self, field: FieldId, shape: &[usize], data: &[f64]) {
         self.push_bytes(field, DType::F64, shape, bytemuck::cast_slice(data));
     }
@@ -96,9 +100,13 @@ pub(crate) fn align_up(x: u64, align: u64) -> u64 {
 /// One checked section: its field, dtype, shape and bytes.
 #[derive(Debug, Clone, Copy)]
 pub struct Section<'a> {
+    /// The field it holds.
     pub field: FieldId,
+    /// Its element type.
     pub dtype: DType,
+    /// Its extents (`ndim` of them).
     pub shape: &'a [u64],
+    /// Its bytes in the payload.
     pub bytes: &'a [u8],
 }
 
@@ -130,16 +138,19 @@ impl<'a> Section<'a> {
         Ok(())
     }
 
+    /// The elements as `f32`; `bad_dtype` if the section holds another type.
     pub fn f32(&self) -> Result<&'a [f32], WireError> {
         self.expect(DType::F32)?;
         self.cast()
     }
 
+    /// The elements as `u32`; `bad_dtype` if the section holds another type.
     pub fn u32(&self) -> Result<&'a [u32], WireError> {
         self.expect(DType::U32)?;
         self.cast()
     }
 
+    /// The elements as `f64`; `bad_dtype` if the section holds another type.
     pub fn f64(&self) -> Result<&'a [f64], WireError> {
         self.expect(DType::F64)?;
         self.cast()

@@ -19,8 +19,11 @@ pub const DEFAULT_INSTANCE: &str = "default";
 /// The service names of one instance.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize)]
 pub struct ServiceNames {
+    /// The request-response service.
     pub rank: String,
+    /// The event a client notifies after sending a request.
     pub request_ready: String,
+    /// The event the selector notifies after answering.
     pub response_ready: String,
 }
 
@@ -48,15 +51,26 @@ impl ServiceNames {
 /// Why an instance name was refused.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
 pub enum InstanceNameError {
+    /// The name is empty.
     #[error("instance name is empty")]
     Empty,
+    /// The name is longer than [`MAX_INSTANCE_NAME_LEN`] bytes.
     #[error("instance name is {len} bytes long; the limit is {MAX_INSTANCE_NAME_LEN}")]
-    TooLong { len: usize },
+    TooLong {
+        /// Its length in bytes.
+        len: usize,
+    },
+    /// The name holds a character outside `[A-Za-z0-9_-]`.
     #[error(
         "instance name {name:?} contains {bad:?}; allowed are ASCII letters, digits, '-' and '_' \
          (names become shared-memory file names, so nothing may escape the directory)"
     )]
-    BadCharacter { name: String, bad: char },
+    BadCharacter {
+        /// The name.
+        name: String,
+        /// The first character that is not allowed.
+        bad: char,
+    },
 }
 
 /// Instance names become parts of shared-memory file names: only `[A-Za-z0-9_-]{1,64}`.

@@ -63,27 +63,50 @@ impl Qos {
 /// Why the selector could not create its services.
 #[derive(Debug, thiserror::Error)]
 pub enum CreateError {
+    /// The instance name is not valid.
     #[error(transparent)]
     InstanceName(#[from] InstanceNameError),
+    /// A service could not be created.
     #[error("could not create service {service}: {detail}")]
-    Service { service: String, detail: String },
+    Service {
+        /// The service name.
+        service: String,
+        /// iceoryx2's reason.
+        detail: String,
+    },
+    /// The server port could not be created (another selector may serve the instance).
     #[error(
         "could not create the server port of {service}: {detail}. Is another selector already \
          serving this instance? Stop it or pick another --instance"
     )]
-    Server { service: String, detail: String },
+    Server {
+        /// The service name.
+        service: String,
+        /// iceoryx2's reason.
+        detail: String,
+    },
+    /// An event port could not be created.
     #[error("could not create an event port of {service}: {detail}")]
-    Event { service: String, detail: String },
+    Event {
+        /// The service name.
+        service: String,
+        /// iceoryx2's reason.
+        detail: String,
+    },
 }
 
 /// The ports the selector holds.
 pub struct SelectorPorts {
+    /// The instance's service names.
     pub names: ServiceNames,
     /// The request-response service: its dynamic config lists the connected clients, whose
     /// sessions end when they are gone.
     pub service: RankService,
+    /// The port requests arrive at.
     pub server: RankServer,
+    /// Woken by clients after they send.
     pub request_ready: Listener<Ipc>,
+    /// Notified after answers are sent.
     pub response_ready: Notifier<Ipc>,
 }
 
@@ -165,21 +188,38 @@ impl SelectorPorts {
 /// Why a client could not connect.
 #[derive(Debug, thiserror::Error)]
 pub enum OpenError {
+    /// The instance name is not valid.
     #[error(transparent)]
     InstanceName(#[from] InstanceNameError),
+    /// No selector serves the instance (its services do not exist or are not reachable).
     #[error("no selector is serving instance {instance:?} ({detail}); start one with `amf-selector serve --instance {instance}`")]
-    NotRunning { instance: String, detail: String },
+    NotRunning {
+        /// The instance name.
+        instance: String,
+        /// iceoryx2's reason.
+        detail: String,
+    },
+    /// A client port could not be created.
     #[error("could not create a port of {service}: {detail}")]
-    Port { service: String, detail: String },
+    Port {
+        /// The service name.
+        service: String,
+        /// iceoryx2's reason.
+        detail: String,
+    },
 }
 
 /// The ports a client holds.
 pub struct ClientPorts {
+    /// The instance's service names.
     pub names: ServiceNames,
     /// The service itself: who serves it, and the clean-up of its dead nodes.
     pub service: RankService,
+    /// The port requests are sent from.
     pub client: RankClient,
+    /// Notified after sending a request.
     pub request_ready: Notifier<Ipc>,
+    /// Woken by the selector after it answers.
     pub response_ready: Listener<Ipc>,
 }
 
@@ -243,16 +283,34 @@ impl ClientPorts {
 /// Why iceoryx2's state directory is not safe to use.
 #[derive(Debug, thiserror::Error)]
 pub enum StateDirError {
+    /// The directory belongs to another user.
     #[error(
         "{path} belongs to uid {owner}, not to this user (uid {me}): its owner could read, \
          replace or remove the shared-memory state of this selector. Remove it (as its owner or \
          root) and start again"
     )]
-    ForeignOwner { path: String, owner: u32, me: u32 },
+    ForeignOwner {
+        /// The directory.
+        path: String,
+        /// Its owner's uid.
+        owner: u32,
+        /// This process's uid.
+        me: u32,
+    },
+    /// The path is a symbolic link or a file.
     #[error("{path} is not a directory (a symbolic link or a file): iceoryx2's state must live in a real directory owned by this user")]
-    NotADirectory { path: String },
+    NotADirectory {
+        /// The path.
+        path: String,
+    },
+    /// The directory could not be inspected or its permissions restricted.
     #[error("cannot inspect or restrict {path}: {detail}")]
-    Io { path: String, detail: String },
+    Io {
+        /// The path.
+        path: String,
+        /// The operating system's reason.
+        detail: String,
+    },
 }
 
 /// iceoryx2's root path (`/tmp/iceoryx2` unless an iceoryx2 config file says otherwise).

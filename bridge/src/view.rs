@@ -7,8 +7,11 @@
 /// A row-major matrix view: `rows × cols` elements of `T`, row `i` at `data[i*cols .. (i+1)*cols]`.
 #[derive(Debug, Clone, Copy)]
 pub struct MatrixView<'a, T> {
+    /// Row-major elements, `rows × cols` of them.
     pub data: &'a [T],
+    /// Number of rows.
     pub rows: usize,
+    /// Number of columns.
     pub cols: usize,
 }
 
@@ -50,6 +53,7 @@ pub enum Objective {
 }
 
 impl Objective {
+    /// Every objective.
     pub const ALL: [Objective; 5] = [
         Objective::Amf,
         Objective::Vtl,
@@ -94,6 +98,7 @@ impl Objective {
 /// Scalar parameters of a `rank` request, already checked for range.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct RankParams {
+    /// The objective.
     pub objective: Objective,
     /// Demonstration noise ρ² (> 0).
     pub noise_var: f64,
@@ -131,6 +136,7 @@ impl Default for RankParams {
 /// `≥ 0`; optional arrays, when present, have their documented lengths.
 #[derive(Debug, Clone, Copy)]
 pub struct RankRequestView<'a> {
+    /// Scalar parameters.
     pub params: RankParams,
     /// `f32[n_D, d]`, may have zero rows.
     pub conditioning: MatrixView<'a, f32>,
@@ -181,6 +187,7 @@ pub enum Kernel {
 }
 
 impl Kernel {
+    /// Every kernel.
     pub const ALL: [Kernel; 2] = [Kernel::Rbf, Kernel::Matern52];
 
     /// The wire code of this kernel (header field `kernel`).
@@ -231,6 +238,7 @@ impl Default for PoolParams {
 /// Kernel parameters of a GP request, already checked for range.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct GpParams {
+    /// Radial profile of both factors.
     pub kernel: Kernel,
     /// ℓ_s (finite, > 0).
     pub state_lengthscale: f64,
@@ -285,11 +293,14 @@ impl TrajectoryPool<'_> {
 /// has `d` columns (possibly zero rows) and is finite; `task_counts` has `n_tasks` entries.
 #[derive(Debug, Clone, Copy)]
 pub struct PoolRequestView<'a> {
+    /// Scalar parameters (`n_tasks` is T of `pool_embeddings`).
     pub params: RankParams,
+    /// Importance-weight parameters.
     pub pool: PoolParams,
     /// `f32[T, S, d]` as a `(T·S) × d` matrix: row `c·S + s` is pool state `s` paired with task
     /// `c`.
     pub pool_embeddings: MatrixView<'a, f32>,
+    /// Trajectories of the pool states and their log-likelihoods.
     pub trajectories: TrajectoryPool<'a>,
     /// `f32[n_D, d]`; `None` selects the default (every pool state paired with its own
     /// trajectory's task); `Some` with zero rows is an explicitly empty conditioning set.
@@ -340,12 +351,15 @@ pub struct ConditioningPairs<'a> {
 pub struct GpRequestView<'a> {
     /// `normalize` is read from the header but ignored: the GP kernel is never normalised.
     pub params: RankParams,
+    /// Importance-weight parameters.
     pub pool: PoolParams,
+    /// Kernel parameters.
     pub gp: GpParams,
     /// `f32[S, d_s]`: the raw pool states.
     pub pool_states: MatrixView<'a, f32>,
     /// `f32[T, d_c]`: the features f_c of each task.
     pub task_features: MatrixView<'a, f32>,
+    /// Trajectories of the pool states and their log-likelihoods.
     pub trajectories: TrajectoryPool<'a>,
     /// `None` selects the default (every pool state paired with its own trajectory's task);
     /// `Some` with zero rows is an explicitly empty conditioning set.

@@ -39,6 +39,7 @@ pub struct SectionEntry {
     pub dtype: u32,
     /// Number of dimensions used in `shape` (0 = scalar, up to [`MAX_NDIM`]).
     pub ndim: u32,
+    /// Zero (keeps `shape` 8-byte aligned).
     pub reserved: u32,
     /// Extent of each dimension; unused dimensions are 0.
     pub shape: [u64; MAX_NDIM],
@@ -97,6 +98,7 @@ pub struct RequestHeader {
     /// `session_open`: an explicit kernel normaliser κ > 0 (0: none; κ then comes from the
     /// `targets` given at open, or is 1 with `normalize` 0). Ignored by every other kind.
     pub kappa: f64,
+    /// Where each named array lies in the payload (`n_sections` used).
     pub sections: [SectionEntry; MAX_SECTIONS],
 }
 
@@ -132,19 +134,25 @@ pub struct ResponseHeader {
     pub session_id: u64,
     /// UTF-8 error message, NUL padded.
     pub message: [u8; MESSAGE_CAPACITY],
+    /// Where each named array lies in the payload (`n_sections` used).
     pub sections: [SectionEntry; MAX_SECTIONS],
 }
 
 /// Element type of a section.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum DType {
+    /// 32-bit float.
     F32,
+    /// 32-bit unsigned integer.
     U32,
+    /// 64-bit float.
     F64,
 }
 
 impl DType {
+    /// Every dtype.
     pub const ALL: [DType; 3] = [DType::F32, DType::U32, DType::F64];
+    /// The wire code (`SectionEntry::dtype`).
     pub fn code(self) -> u32 {
         match self {
             DType::F32 => 1,
@@ -152,15 +160,18 @@ impl DType {
             DType::F64 => 3,
         }
     }
+    /// The dtype with wire code `code`, if any.
     pub fn from_code(code: u32) -> Option<Self> {
         Self::ALL.into_iter().find(|d| d.code() == code)
     }
+    /// Bytes per element.
     pub fn size(self) -> u64 {
         match self {
             DType::F32 | DType::U32 => 4,
             DType::F64 => 8,
         }
     }
+    /// The name used in errors and the wire-layout export.
     pub fn name(self) -> &'static str {
         match self {
             DType::F32 => "f32",
@@ -200,6 +211,7 @@ pub enum RequestKind {
 }
 
 impl RequestKind {
+    /// Every kind.
     pub const ALL: [RequestKind; 8] = [
         RequestKind::Rank,
         RequestKind::Ping,
@@ -210,6 +222,7 @@ impl RequestKind {
         RequestKind::SessionRank,
         RequestKind::SessionClose,
     ];
+    /// The wire code (header field `kind`).
     pub fn code(self) -> u32 {
         match self {
             RequestKind::Rank => 1,
@@ -222,9 +235,11 @@ impl RequestKind {
             RequestKind::SessionClose => 8,
         }
     }
+    /// The kind with wire code `code`, if any.
     pub fn from_code(code: u32) -> Option<Self> {
         Self::ALL.into_iter().find(|k| k.code() == code)
     }
+    /// The lowercase name used in npz files (`kind`) and errors.
     pub fn name(self) -> &'static str {
         match self {
             RequestKind::Rank => "rank",
@@ -247,6 +262,7 @@ impl RequestKind {
                 | RequestKind::SessionClose
         )
     }
+    /// The kind called `name`, if any.
     pub fn from_name(name: &str) -> Option<Self> {
         Self::ALL.into_iter().find(|k| k.name() == name)
     }
@@ -256,16 +272,20 @@ macro_rules! field_ids {
     ($($variant:ident = $code:literal, $name:literal;)*) => {
         /// The named arrays and parameters of the wire contract (DESIGN.md §3).
         #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
-        pub enum FieldId { $($variant,)* }
+        pub enum FieldId { $(#[doc = concat!("`", $name, "`.")] $variant,)* }
 
         impl FieldId {
+            /// Every field.
             pub const ALL: &'static [FieldId] = &[$(FieldId::$variant,)*];
+            /// The wire code (`SectionEntry::field`, `ResponseHeader::error_field`).
             pub fn code(self) -> u32 { match self { $(FieldId::$variant => $code,)* } }
+            /// The field with wire code `code`, if any.
             pub fn from_code(code: u32) -> Option<Self> {
                 match code { $($code => Some(FieldId::$variant),)* _ => None }
             }
             /// The field's name: npz key, Python keyword and JSON name.
             pub fn name(self) -> &'static str { match self { $(FieldId::$variant => $name,)* } }
+            /// The field called `name`, if any.
             pub fn from_name(name: &str) -> Option<Self> {
                 match name { $($name => Some(FieldId::$variant),)* _ => None }
             }
@@ -339,12 +359,17 @@ macro_rules! error_codes {
         pub enum ErrorCode { $(#[doc = $doc] $variant,)* }
 
         impl ErrorCode {
+            /// Every code.
             pub const ALL: &'static [ErrorCode] = &[$(ErrorCode::$variant,)*];
+            /// The wire code (`ResponseHeader::status`).
             pub fn code(self) -> u32 { match self { $(ErrorCode::$variant => $code,)* } }
+            /// The error code with wire code `code`, if any.
             pub fn from_code(code: u32) -> Option<Self> {
                 match code { $($code => Some(ErrorCode::$variant),)* _ => None }
             }
+            /// The lowercase name used in errors and by the Python client.
             pub fn name(self) -> &'static str { match self { $(ErrorCode::$variant => $name,)* } }
+            /// What the code means, in one sentence.
             pub fn description(self) -> &'static str { match self { $(ErrorCode::$variant => $doc,)* } }
         }
     };

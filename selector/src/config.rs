@@ -16,9 +16,13 @@ use crate::handler::HandlerConfig;
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
 #[serde(default, deny_unknown_fields)]
 pub struct Config {
+    /// `[service]`: instance, QoS, clean-up interval, shared-memory directory.
     pub service: ServiceConfig,
+    /// `[limits]`: the largest request the selector accepts.
     pub limits: Limits,
+    /// `[defaults]`: ρ² and σ_p² when a request leaves them at 0.
     pub defaults: ParamDefaults,
+    /// `[engine]`: threads and the exact budget.
     pub engine: EngineConfig,
     /// Bounds on the stateful sessions (`session_open` … `session_close`).
     pub sessions: SessionLimits,
@@ -132,18 +136,30 @@ fn read_config_file(path: &Path) -> Result<String, ConfigError> {
 /// Why a configuration could not be used.
 #[derive(Debug, thiserror::Error)]
 pub enum ConfigError {
+    /// The file could not be read.
     #[error("cannot read config file {path}: {source}")]
     Read {
+        /// The file.
         path: PathBuf,
+        /// The operating system's reason.
         source: std::io::Error,
     },
+    /// The file is not valid TOML for this configuration.
     #[error("config file {path} is not valid: {source}")]
     Parse {
+        /// The file.
         path: PathBuf,
+        /// The parser's reason (it names the key).
         source: toml::de::Error,
     },
+    /// A value is out of range.
     #[error("config file {path}: {message}")]
-    Invalid { path: PathBuf, message: String },
+    Invalid {
+        /// The file.
+        path: PathBuf,
+        /// Which key is out of range, and its limit.
+        message: String,
+    },
 }
 
 impl Config {

@@ -21,8 +21,11 @@ use crate::{gp, pool};
 /// What the handler needs to know about the selector's configuration.
 #[derive(Debug, Clone)]
 pub struct HandlerConfig {
+    /// Limits every request is checked against.
     pub limits: Limits,
+    /// ρ² and σ_p² for requests that leave them at 0.
     pub defaults: ParamDefaults,
+    /// Threads and the exact budget of the engine.
     pub engine: EngineOptions,
 }
 

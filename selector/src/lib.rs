@@ -4,13 +4,22 @@
 //! as a library, and the `amf-selector` binary around it: the long-lived iceoryx2 service and
 //! an offline mode on `.npz` files. The engine never sees iceoryx2; the wire contract and its
 //! validation live in the `amf-bridge` crate.
+//!
+//! What the engine computes, and why it is built the way it is, is in the repository's
+//! `docs/design.md`; the module map of the engine is at the top of [`engine`].
+
+#![deny(missing_docs)]
 
 pub mod config;
 pub mod engine;
 pub mod fault_injection;
 pub mod gp;
 pub mod handler;
+// The offline reader's public items get their documentation with its rework (the npy reader
+// and the offline mode's speed, another change under way), so both files are left alone here.
+#[allow(missing_docs)]
 pub mod npz;
+#[allow(missing_docs)]
 pub mod offline;
 pub mod pool;
 pub mod serve;

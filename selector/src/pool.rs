@@ -3,8 +3,8 @@
 //!
 //! The reduction, with M trajectories, S pool states, T tasks and L_i the states of trajectory i:
 //!
-//! - log w_i(c) = τ·(traj_loglik[i, c] − traj_loglik[i, traj_task[i]]); w̄(c) = softmax over i,
-//!   computed in f64 by log-sum-exp; effective sample size 1/Σ_i w̄_i(c)².
+//! - log w_i(c) = τ·(`traj_loglik[i, c]` − `traj_loglik[i, traj_task[i]]`); w̄(c) = softmax
+//!   over i, computed in f64 by log-sum-exp; effective sample size 1/Σ_i w̄_i(c)².
 //! - Targets: every pair (c, s), row `c·S + s`, weight ω = μ(c)·w̄_{traj(s)}(c)/L_{traj(s)},
 //!   task c.
 //! - Blocks of task c': every trajectory j re-paired with c' (its rows at task c'), weight
@@ -34,7 +34,9 @@ use crate::engine::{self, EngineError, EngineOptions};
 /// Self-normalised importance weights w̄_i(c) of every trajectory i for every task c.
 #[derive(Debug, Clone, PartialEq)]
 pub struct ImportanceWeights {
+    /// Tasks T.
     pub n_tasks: usize,
+    /// Trajectories M.
     pub n_trajectories: usize,
     /// w̄_i(c) at `c·M + i`; each task's M weights sum to 1.
     pub weights: Vec<f64>,
@@ -121,8 +123,11 @@ pub fn proxy_blocks(weights: &[f64], max_proxies: Option<u32>) -> Vec<(usize, f6
 /// One proxy block of the reduced request: trajectory `traj` re-paired with `task`.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct ProxyBlock {
+    /// The task the trajectory is re-paired with.
     pub task: u32,
+    /// The trajectory.
     pub traj: u32,
+    /// w̄_traj(task), renormalised over the kept blocks of the task.
     pub weight: f32,
 }
 
@@ -130,8 +135,11 @@ pub struct ProxyBlock {
 /// blocks and the default conditioning, and their weights.
 #[derive(Debug, Clone, PartialEq)]
 pub struct PoolPlan {
+    /// Tasks T.
     pub n_tasks: usize,
+    /// Pool states S.
     pub n_states: usize,
+    /// The self-normalised importance weights.
     pub weights: ImportanceWeights,
     /// Pool states of each trajectory.
     pub ranges: Vec<Range<usize>>,
@@ -142,6 +150,7 @@ pub struct PoolPlan {
     /// Blocks by task, in pool (trajectory) order within a task; blocks of weight 0 (in f32)
     /// left out.
     pub blocks: Vec<ProxyBlock>,
+    /// The task each trajectory was demonstrated for.
     pub traj_task: Vec<u32>,
 }
 
@@ -211,18 +220,26 @@ pub enum ConditioningRows<'a> {
 /// as candidates too when every (task, trajectory) block is kept; small owned index arrays.
 #[derive(Debug, Clone)]
 pub struct ReducedRequest<'a> {
+    /// Scalar parameters of the reduced request.
     pub params: RankParams,
     /// Row `c·S + s`: pool state s paired with task c.
     pub targets: MatrixView<'a, f32>,
+    /// ω of each target row.
     pub target_weights: Vec<f32>,
+    /// Task of each target row.
     pub target_tasks: Vec<u32>,
+    /// Conditioning rows, row-major `n_D × d` (borrowed when given explicitly).
     pub conditioning: Cow<'a, [f32]>,
     /// Borrowed from the pair matrix when every block is kept (it then is the pair matrix,
     /// block by block); otherwise a copy of the kept blocks' rows only.
     pub candidates: Cow<'a, [f32]>,
+    /// Block of each candidate row.
     pub candidate_block: Vec<u32>,
+    /// Task of each block.
     pub block_task: Vec<u32>,
+    /// Weight of each block within its task.
     pub block_weight: Vec<f32>,
+    /// Demonstrations per task so far.
     pub task_counts: Option<&'a [u32]>,
 }
 

@@ -23,6 +23,7 @@ use crate::session::SessionStore;
 /// Why the service could not start or stopped with an error.
 #[derive(Debug, thiserror::Error)]
 pub enum ServeError {
+    /// `shm_dir` cannot hold one maximal request.
     #[error(
         "{dir} has {free_mib} MiB free, but one request of limits.max_request_bytes = {need_mib} MiB \
          must fit there (iceoryx2 keeps requests in shared memory; an overfull {dir} kills the writer \
@@ -30,20 +31,36 @@ pub enum ServeError {
          or lower limits.max_request_bytes in the config"
     )]
     ShmTooSmall {
+        /// The shared-memory directory.
         dir: String,
+        /// Its free space, MiB.
         free_mib: u64,
+        /// What one maximal request needs, MiB.
         need_mib: u64,
     },
+    /// The free space of `shm_dir` could not be read.
     #[error("cannot inspect {dir}: {detail}")]
-    ShmUnreadable { dir: String, detail: String },
+    ShmUnreadable {
+        /// The shared-memory directory.
+        dir: String,
+        /// The operating system's reason.
+        detail: String,
+    },
+    /// iceoryx2 failed (creating the node or the WaitSet, or while waiting).
     #[error("iceoryx2: {0}")]
     Iceoryx(String),
+    /// The services could not be created.
     #[error(transparent)]
     Create(#[from] amf_bridge::transport::CreateError),
+    /// iceoryx2's state directory is unsafe.
     #[error(transparent)]
     StateDir(#[from] amf_bridge::transport::StateDirError),
+    /// `shm_dir` is not a directory.
     #[error("service.shm_dir {dir} is not a directory")]
-    ShmNotADirectory { dir: String },
+    ShmNotADirectory {
+        /// The configured path.
+        dir: String,
+    },
 }
 
 /// Free bytes of the filesystem behind `dir`.

@@ -30,6 +30,7 @@ pub const TOMBSTONES: usize = 4096;
 /// Why a session ended.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum Ended {
+    /// Closed by its owner.
     Closed,
     /// Unused for this many seconds.
     Expired(f64),
@@ -41,6 +42,7 @@ pub enum Ended {
 pub struct Session {
     /// `UniqueClientId::value()` of the client port that opened it.
     pub owner: u128,
+    /// Its posterior.
     pub posterior: SessionPosterior,
     last_used: Instant,
 }
@@ -97,10 +99,12 @@ impl SessionStore {
         }
     }
 
+    /// Sessions open now.
     pub fn len(&self) -> usize {
         self.sessions.len()
     }
 
+    /// Whether no session is open.
     pub fn is_empty(&self) -> bool {
         self.sessions.is_empty()
     }

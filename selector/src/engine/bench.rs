@@ -185,7 +185,7 @@ impl<'a> Prepared<'a> {
     }
 }
 
-/// The vector-state fix-up of [`super::cpu`] (for the libm-after-GEMM benchmark).
+/// The vector-state fix-up of the engine's `cpu` module (for the libm-after-GEMM benchmark).
 pub fn clear_upper_state() {
     super::cpu::clear_upper_state();
 }

@@ -30,9 +30,11 @@ impl fmt::Display for EngineErrorKind {
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
 #[error("{kind} in `{field}`: {message}")]
 pub struct EngineError {
+    /// What kind of failure.
     pub kind: EngineErrorKind,
     /// Wire name of the offending field (`targets`, `target_weights`, `candidates`, ...).
     pub field: &'static str,
+    /// Human-readable detail.
     pub message: String,
 }
 

@@ -22,7 +22,9 @@ use super::posterior::Space;
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Precision {
+    /// f32 products (the large-request default; see `cross.rs` for the error bound).
     F32,
+    /// f64 products.
     F64,
 }
 
@@ -51,7 +53,7 @@ pub struct Tuning {
     pub transform_columns: usize,
     /// When `amf` (or per-target `vtl`) would need more than this many flops for its cross
     /// products (B·2·N·R·d), the target rows are sampled by weight, stratified by task, to fit
-    /// it (see [`super::sampling`]); `None` (the default) is always exact. The outcome then
+    /// it (the `sampling` module); `None` (the default) is always exact. The outcome then
     /// has mode `Sampled` and a `SamplingSummary`; the profile has the full
     /// [`super::profile::SamplingReport`]. The service sets it from `engine.exact_budget_gflop`
     /// through [`super::options::EngineOptions`].

@@ -13,7 +13,9 @@ use super::posterior::Space;
 /// Time and work of one phase, summed over the greedy steps.
 #[derive(Debug, Clone, Copy, Default, PartialEq, serde::Serialize)]
 pub struct PhaseStat {
+    /// Wall-clock seconds.
     pub seconds: f64,
+    /// Floating-point operations, by the engine's own count.
     pub flops: f64,
 }
 
@@ -65,12 +67,14 @@ pub struct Profile {
     pub steps: usize,
     /// Worker threads of the chunked passes.
     pub workers: usize,
-    /// Estimated flops of the space-dependent phases under each representation.
+    /// Estimated flops of the space-dependent phases in weight space.
     pub cost_weight_space: f64,
+    /// The same in function space.
     pub cost_function_space: f64,
     /// Largest working memory the engine held at once, by its own accounting of its large
     /// buffers (factor, panel, per-worker chunks), in bytes.
     pub peak_buffer_bytes: usize,
+    /// Time and work of each phase.
     pub phases: Phases,
     /// Set when the target rows were sampled (beyond the exact budget).
     pub sampling: Option<SamplingReport>,
@@ -78,18 +82,21 @@ pub struct Profile {
     pub total_seconds: f64,
 }
 
-/// What a sampled ranking reports beside the ranking (see [`super::sampling`]); the response
+/// What a sampled ranking reports beside the ranking (the `sampling` module); the response
 /// carries its summary (`amf_bridge::outcome::SamplingSummary`).
 #[derive(Debug, Clone, Default, PartialEq, serde::Serialize)]
 pub struct SamplingReport {
-    /// The budget, and what the exact computation would have cost (B·2·N·R·d).
+    /// The budget: the flops the cross products may spend.
     pub budget_flops: f64,
+    /// What the exact computation would have cost (B·2·N·R·d).
     pub exact_flops: f64,
-    /// Draws used, of the request's target rows.
+    /// Draws used.
     pub sampled_targets: usize,
+    /// The request's target rows.
     pub total_targets: usize,
-    /// Strata (target tasks with weight), and how many were taken whole (no sampling error).
+    /// Strata (target tasks with weight).
     pub strata: usize,
+    /// Strata taken whole (no sampling error).
     pub exact_strata: usize,
     /// First-step score and its standard error, per ranked task (ascending id).
     pub scores: Vec<TaskEstimate>,
@@ -100,8 +107,11 @@ pub struct SamplingReport {
 /// An estimated task score.
 #[derive(Debug, Clone, Copy, Default, PartialEq, serde::Serialize)]
 pub struct TaskEstimate {
+    /// Task id.
     pub task: u32,
+    /// Its estimated first-step score.
     pub score: f64,
+    /// The score's standard error.
     pub stderr: f64,
 }
 

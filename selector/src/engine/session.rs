@@ -165,18 +165,22 @@ impl SessionPosterior {
         self.post.observed()
     }
 
+    /// Embedding dimension d, fixed at open.
     pub fn dim(&self) -> usize {
         self.dim
     }
 
+    /// ρ², fixed at open.
     pub fn noise_var(&self) -> f64 {
         self.noise_var
     }
 
+    /// σ_p², fixed at open.
     pub fn prior_var(&self) -> f64 {
         self.prior_var
     }
 
+    /// The kernel normaliser κ, fixed at open.
     pub fn kappa(&self) -> f64 {
         self.kappa
     }

@@ -10,7 +10,9 @@
 /// The factor L (n × rank, column-major), its pivots and the final residual bound.
 #[derive(Debug, Clone, PartialEq)]
 pub struct PivotedCholesky {
+    /// Order of the factorised matrix.
     pub n: usize,
+    /// Columns of L kept.
     pub rank: usize,
     /// Column j of L at `factor[j·n .. (j+1)·n]`.
     pub factor: Vec<f64>,

@@ -38,6 +38,7 @@ pub fn squared_distance(a: &[f32], b: &[f32]) -> f64 {
 /// One factor of the product kernel: a profile and a lengthscale.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Factor {
+    /// The radial profile.
     pub kernel: Kernel,
     /// 1/ℓ².
     inv_l2: f64,

@@ -63,7 +63,9 @@ pub struct PairFeaturesOf<T> {
     /// n_pairs × rank, row-major: rows `c·S + s` for pool state s with task c, then row
     /// `T·S + k` for explicit conditioning pair k.
     pub phi: Vec<T>,
+    /// Rows of `phi`.
     pub n_pairs: usize,
+    /// Columns of `phi` (the number of features).
     pub rank: usize,
     /// Largest residual diagonal σ_p² − ‖φ(x)‖² over the pairs (f64 features, before rounding
     /// to f32).
