@@ -1,7 +1,8 @@
 //! The engine against an independent brute-force reference.
 //!
-//! The reference is written from DESIGN.md §3 alone, in *function space*, with plain `Vec<f64>`
-//! and a naive Cholesky: it builds the kernel matrix k = σ_p²/κ·φᵀφ' over conditioning ∪
+//! The reference is written from DESIGN.md §3 alone, in *function space*, with nalgebra's
+//! dense Cholesky and triangular solve (no linear algebra shared with the engine, which uses
+//! faer): it builds the kernel matrix k = σ_p²/κ·φᵀφ' over conditioning ∪
 //! candidates ∪ targets explicitly and computes v(x) = k(x,x) − k_xS (K_SS + ρ²I)⁻¹ k_Sx for
 //! every conditioning set S it needs, re-running the greedy loop itself. The engine works in
 //! weight or function space with faer, f64 or f32 cross products, 1 or more threads;
@@ -18,6 +19,8 @@
 
 use amf_bridge::outcome::{ComputeMode, RankOutcome};
 use amf_bridge::view::{MatrixView, Objective, RankParams, RankRequestView};
+use nalgebra::DMatrix;
+
 use amf_selector::engine::{
     rank, rank_in_session_profiled, rank_profiled, EngineErrorKind, EngineOptions, Precision,
     SessionPosterior, Space, Tuning,
@@ -239,32 +242,6 @@ fn random_request(
 // The reference
 // ---------------------------------------------------------------------------------------------
 
-/// Naive in-place lower Cholesky of a row-major n×n matrix; false if not positive definite.
-fn naive_cholesky(a: &mut [f64], n: usize) -> bool {
-    for j in 0..n {
-        let mut s = a[j * n + j];
-        for k in 0..j {
-            s -= a[j * n + k] * a[j * n + k];
-        }
-        if s <= 0.0 {
-            return false;
-        }
-        let l = s.sqrt();
-        a[j * n + j] = l;
-        for i in j + 1..n {
-            let mut s = a[i * n + j];
-            for k in 0..j {
-                s -= a[i * n + k] * a[j * n + k];
-            }
-            a[i * n + j] = s / l;
-        }
-        for i in 0..j {
-            a[i * n + j] = 0.0;
-        }
-    }
-    true
-}
-
 /// Function-space GP over all rows of a request: indices 0..n_D conditioning, then candidates,
 /// then targets.
 struct Reference {
@@ -346,30 +323,25 @@ impl Reference {
         (self.n_cond + self.n_cands..self.n_all).collect()
     }
 
-    /// v(q) = k_qq − k_qS (K_SS + ρ²I)⁻¹ k_Sq for every q, clamped at 0.
+    /// v(q) = k_qq − k_qS (K_SS + ρ²I)⁻¹ k_Sq for every q, clamped at 0: with the Cholesky
+    /// factor K_SS + ρ²I = L Lᵀ (nalgebra), k_qS (K_SS + ρ²I)⁻¹ k_Sq = ‖L⁻¹ k_Sq‖².
     fn variances(&self, s: &[usize], queries: &[usize]) -> Vec<f64> {
         let n = s.len();
-        let mut a = vec![0.0; n * n];
-        for i in 0..n {
-            for j in 0..n {
-                a[i * n + j] = self.k(s[i], s[j]) + if i == j { self.noise } else { 0.0 };
-            }
-        }
-        assert!(naive_cholesky(&mut a, n), "reference Cholesky failed");
+        let gram = DMatrix::from_fn(n, n, |i, j| {
+            self.k(s[i], s[j]) + if i == j { self.noise } else { 0.0 }
+        });
+        let cross = DMatrix::from_fn(n, queries.len(), |i, j| self.k(s[i], queries[j]));
+        let factor = gram
+            .cholesky()
+            .expect("reference Cholesky failed: K_SS + ρ²I is not positive definite");
+        let alpha = factor
+            .l()
+            .solve_lower_triangular(&cross)
+            .expect("reference triangular solve failed");
         queries
             .iter()
-            .map(|&q| {
-                // forward substitution L α = k_Sq
-                let mut alpha = vec![0.0; n];
-                for i in 0..n {
-                    let mut x = self.k(s[i], q);
-                    for k in 0..i {
-                        x -= a[i * n + k] * alpha[k];
-                    }
-                    alpha[i] = x / a[i * n + i];
-                }
-                (self.k(q, q) - alpha.iter().map(|x| x * x).sum::<f64>()).max(0.0)
-            })
+            .enumerate()
+            .map(|(j, &q)| (self.k(q, q) - alpha.column(j).norm_squared()).max(0.0))
             .collect()
     }
 
