@@ -270,6 +270,25 @@ def test_report_helpers():
     ]
     table = format_table(runs, ["amf", "uniform"])
     assert "+0.200" in table
+    header, rule, row = table.splitlines()  # a Markdown table: header, rule, one row
+    cells = [c.strip() for c in header.strip("|").split("|")]
+    assert cells == ["coverage", "amf", "uniform", "amf-uniform [90% CI]"]
+    assert set(rule) <= set("|-: ")
+    assert [c.strip() for c in row.strip("|").split("|")][:3] == ["3", "0.900", "0.700"]
+
+
+def test_bootstrap_interval_matches_a_brute_force_percentile_bootstrap():
+    """The percentile bootstrap (scipy) agrees with resampling seeds by hand (numpy)."""
+    rng = _rng(11)
+    for samples in (rng.normal(size=(5, 4)), rng.exponential(size=(12, 2)), rng.normal(size=(3,))):
+        low, high = bootstrap_mean_ci(samples, level=0.9, n_boot=20_000, seed=3)
+        n = samples.shape[0]
+        means = samples[rng.integers(0, n, size=(20_000, n))].mean(axis=1)
+        ref_low, ref_high = np.quantile(means, [0.05, 0.95], axis=0)
+        spread = samples.std(axis=0) / np.sqrt(n)
+        np.testing.assert_allclose(low, ref_low, atol=0.05 * spread.max() + 1e-12)
+        np.testing.assert_allclose(high, ref_high, atol=0.05 * spread.max() + 1e-12)
+        assert np.all(low <= samples.mean(axis=0)) and np.all(samples.mean(axis=0) <= high)
 
 
 def test_blas_threads_limits_and_restores():

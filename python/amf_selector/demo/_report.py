@@ -1,93 +1,31 @@
-"""Reporting helpers of the demos: progress bar, bootstrap bands, summary table, plot."""
+"""Reporting helpers of the demos: bootstrap bands, summary table, plot.
+
+The statistics and the table come from maintained libraries (``scipy.stats.bootstrap``,
+``tabulate``); what is left here is what the demos mean by them: which resamples, which
+columns, which pairs of runs. The progress bar is ``tqdm``, used directly by the demos.
+"""
 
 from __future__ import annotations
 
 import math
-import sys
-import time
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, TextIO
+from typing import Any
 
 import numpy as np
+from scipy import stats
+from tabulate import tabulate
 
-__all__ = ["Progress", "bootstrap_mean_ci", "format_table", "plot_success"]
-
-
-class Progress:
-    """A tiny progress bar on a stream (in place on a terminal, a line every 10% otherwise).
-
-    Parameters
-    ----------
-    total : int
-        Number of steps.
-    label : str, optional
-        Text before the bar.
-    stream : file, optional
-        Where to write (default ``sys.stderr``).
-    enabled : bool, optional
-        Write nothing when false.
-    """
-
-    def __init__(
-        self,
-        total: int,
-        label: str = "",
-        stream: TextIO | None = None,
-        *,
-        enabled: bool = True,
-    ) -> None:
-        self.total = max(int(total), 1)
-        self.label = label
-        self.stream = stream if stream is not None else sys.stderr
-        self.enabled = enabled
-        self.done = 0
-        self.start = time.monotonic()
-        self._tty = bool(getattr(self.stream, "isatty", lambda: False)())
-        self._last_decile = -1
-        self._last_draw = 0.0
-
-    def update(self, steps: int = 1) -> None:
-        """Advance by ``steps`` and redraw."""
-        self.done = min(self.done + steps, self.total)
-        if not self.enabled:
-            return
-        now = time.monotonic()
-        if self._tty:
-            if now - self._last_draw >= 0.1 or self.done == self.total:
-                self._last_draw = now
-                self.stream.write("\r" + self._line(now))
-                self.stream.flush()
-        else:
-            decile = (10 * self.done) // self.total
-            if decile != self._last_decile:
-                self._last_decile = decile
-                self.stream.write(self._line(now) + "\n")
-                self.stream.flush()
-
-    def close(self) -> None:
-        """End the bar's line."""
-        if self.enabled and self._tty:
-            self.stream.write("\r" + self._line(time.monotonic()) + "\n")
-            self.stream.flush()
-
-    def _line(self, now: float) -> str:
-        elapsed = now - self.start
-        frac = self.done / self.total
-        width = 30
-        bar = "#" * int(round(width * frac)) + "." * (width - int(round(width * frac)))
-        eta = elapsed / frac - elapsed if frac > 0 else math.nan
-        eta_text = f"ETA {eta:5.0f} s" if math.isfinite(eta) else "ETA     ? s"
-        return (
-            f"{self.label}[{bar}] {self.done}/{self.total} rounds, "
-            f"{elapsed:5.0f} s elapsed, {eta_text}"
-        )
+__all__ = ["bootstrap_mean_ci", "format_table", "plot_success"]
 
 
 def bootstrap_mean_ci(
     samples: np.ndarray, level: float = 0.9, n_boot: int = 2000, seed: int = 0
 ) -> tuple[np.ndarray, np.ndarray]:
     """Percentile bootstrap confidence interval of the mean over the first axis.
+
+    ``scipy.stats.bootstrap`` with the percentile method (the 5th and 95th percentiles of the
+    resampled means at ``level=0.9``), resampling whole rows (seeds) for every column at once.
 
     Parameters
     ----------
@@ -103,18 +41,22 @@ def bootstrap_mean_ci(
     Returns
     -------
     low, high : numpy.ndarray, shape (...)
-        Interval bounds (equal to the mean when ``n == 1``).
+        Interval bounds (equal to the mean when ``n == 1``, where there is nothing to resample).
     """
     samples = np.asarray(samples, dtype=np.float64)
-    n = samples.shape[0]
-    if n <= 1:
+    if samples.shape[0] <= 1:
         mean = samples.mean(axis=0)
         return mean, mean
-    rng = np.random.default_rng(seed)
-    idx = rng.integers(0, n, size=(n_boot, n))
-    means = samples[idx].mean(axis=1)
-    alpha = (1.0 - level) / 2.0
-    return np.quantile(means, alpha, axis=0), np.quantile(means, 1.0 - alpha, axis=0)
+    result = stats.bootstrap(
+        (samples,),
+        np.mean,
+        n_resamples=n_boot,
+        confidence_level=level,
+        method="percentile",
+        axis=0,
+        rng=np.random.default_rng(seed),
+    )
+    return np.asarray(result.confidence_interval.low), np.asarray(result.confidence_interval.high)
 
 
 def format_table(runs: Sequence[dict[str, Any]], strategies: Sequence[str]) -> str:
@@ -130,28 +72,23 @@ def format_table(runs: Sequence[dict[str, Any]], strategies: Sequence[str]) -> s
     Returns
     -------
     str
-        The table.
+        The table, as GitHub Markdown (it pastes into a README as is).
     """
     by_key = {(r["coverage"], r["strategy"]): r for r in runs}
     coverages = sorted({r["coverage"] for r in runs})
     comparisons = [s for s in ("uniform", "rebalance") if s in strategies and "amf" in strategies]
-    header = f"{'coverage':>8}" + "".join(f"  {s:>9}" for s in strategies)
-    header += "".join(f"  {'amf-' + s + ' [90% CI]':>26}" for s in comparisons)
-    lines = [header]
+    headers = ["coverage", *strategies, *(f"amf-{s} [90% CI]" for s in comparisons)]
+    rows = []
     for k in coverages:
-        row = f"{k:>8}"
+        row: list[str] = [str(k)]
         for s in strategies:
             run = by_key.get((k, s))
-            row += f"  {run['auc']:>9.3f}" if run else f"  {'-':>9}"
+            row.append(f"{run['auc']:.3f}" if run else "-")
         for s in comparisons:
             diff = paired_difference(by_key.get((k, "amf")), by_key.get((k, s)))
-            if diff is None:
-                row += f"  {'-':>26}"
-            else:
-                mean, low, high = diff
-                row += f"  {f'{mean:+.3f} [{low:+.3f}, {high:+.3f}]':>26}"
-        lines.append(row)
-    return "\n".join(lines)
+            row.append("-" if diff is None else f"{diff[0]:+.3f} [{diff[1]:+.3f}, {diff[2]:+.3f}]")
+        rows.append(row)
+    return tabulate(rows, headers=headers, tablefmt="github", disable_numparse=True)
 
 
 def paired_difference(

@@ -905,13 +905,13 @@ def run_experiment(
     list of RunResult
         In the order of the combinations (coverage, then strategy, then seed).
     """
-    from ._report import Progress
+    from tqdm import tqdm
 
     for s in strategies:
         if s not in STRATEGIES:
             raise ValueError(f"unknown strategy {s!r}; choose from {STRATEGIES}")
     jobs = [(k, s, seed) for k in coverages for s in strategies for seed in seeds]
-    bar = Progress(len(jobs) * config.rounds, enabled=progress)
+    bar = tqdm(total=len(jobs) * config.rounds, unit="round", disable=not progress, file=sys.stderr)
     results: list[RunResult] = []
     if workers <= 1:
         client = None

@@ -650,21 +650,30 @@ def summarize(results: Sequence[RunResult], strategies: Sequence[str]) -> list[d
 
 
 def format_table(runs: Sequence[dict[str, Any]], hard: np.ndarray) -> str:
-    """Format a text table: AUC with its band, initial and final success, hard-task picks."""
-    lines = [
-        f"{'strategy':<16} {'prior':>5} {'AUC':>6} {'95% CI':>15} {'initial':>7} "
-        f"{'final':>6} {'hard picks':>10} {'seeds':>5}  {'amf - this (paired 95% CI)':>27}"
-    ]
+    """Format a Markdown table: AUC with its band, initial and final success, hard-task picks."""
+    from tabulate import tabulate
+
+    headers = ["strategy", "prior", "AUC", "95% CI", "initial", "final", "hard picks", "seeds"]
+    headers.append("amf - this (paired 95% CI)")
+    rows = []
     for run in runs:
         picks = np.asarray(run["picks_per_task"])
         share = picks[hard].sum() / max(picks.sum(), 1)
         lo, hi = run["auc_ci"]
-        lines.append(
-            f"{run['strategy']:<16} {'yes' if run['adaptive_prior'] else 'no':>5} "
-            f"{run['auc']:>6.3f} [{lo:>6.3f}, {hi:>6.3f}] {run['initial']:>7.3f} "
-            f"{run['curve'][-1]:>6.3f} {share:>9.0%} {run['seeds']:>5}  {_paired_text(run):>27}"
+        rows.append(
+            [
+                run["strategy"],
+                "yes" if run["adaptive_prior"] else "no",
+                f"{run['auc']:.3f}",
+                f"[{lo:.3f}, {hi:.3f}]",
+                f"{run['initial']:.3f}",
+                f"{run['curve'][-1]:.3f}",
+                f"{share:.0%}",
+                str(run["seeds"]),
+                _paired_text(run),
+            ]
         )
-    return "\n".join(lines)
+    return tabulate(rows, headers=headers, tablefmt="github", disable_numparse=True)
 
 
 def _paired_text(run: dict[str, Any]) -> str:
