@@ -1,9 +1,9 @@
 #!/usr/bin/env bash
 # One-time (idempotent) set-up of a fresh clone: release build of the selector, a Python virtual
-# environment in .venv with the pinned test tools, the amf_selector package (editable) and the
-# JAX/MJX producer, and a second one in .venv-torch for the PyTorch/LeRobot/Metaworld producer
-# (their pins conflict with JAX/MJX's: mujoco 3.3.0 vs 3.17, numpy < 2.3). Each step prints how
-# long it took.
+# environment in .venv with the pinned test tools, the amf_selector package (editable, with the
+# binary beside python, as the wheel installs it) and the JAX/MJX producer, and a second one in
+# .venv-torch for the PyTorch/LeRobot/Metaworld producer (their pins conflict with JAX/MJX's:
+# mujoco 3.3.0 vs 3.17, numpy < 2.3). Each step prints how long it took.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -44,7 +44,17 @@ if [ ! -x .venv/bin/python ]; then
 fi
 step "installing Python packages into .venv"
 .venv/bin/python -m pip install --quiet --disable-pip-version-check -r python/requirements-dev.txt
-.venv/bin/python -m pip install --quiet --disable-pip-version-check --no-deps -e ./python
+# The package, editable (Python changes need no reinstall) and built by maturin as the wheel is,
+# which also puts the binary beside python (.venv/bin/amf-selector). pip runs again only when
+# python/pyproject.toml changes; after a cargo build, that binary is refreshed by a copy.
+stamp=.venv/.amf-selector-pyproject.sha256
+want=$(sha256sum python/pyproject.toml | cut -d' ' -f1)
+if [ "$(cat "$stamp" 2>/dev/null)" != "$want" ] || ! .venv/bin/python -c 'import amf_selector' 2>/dev/null; then
+  .venv/bin/python -m pip install --quiet --disable-pip-version-check --no-deps -e ./python
+  echo "$want" > "$stamp"
+fi
+cmp -s target/release/amf-selector .venv/bin/amf-selector ||
+  install -m 755 target/release/amf-selector .venv/bin/amf-selector
 if .venv/bin/python -c 'import sys; sys.exit(0 if sys.version_info >= (3, 12) else 1)'; then
   step "installing the JAX/MJX producer's packages (python/requirements-jax.txt)"
   .venv/bin/python -m pip install --quiet --disable-pip-version-check -r python/requirements-jax.txt

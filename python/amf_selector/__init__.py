@@ -23,11 +23,16 @@ Start a selector with ``amf-selector serve --instance NAME``, then::
 importance weights), and :meth:`Client.rank_gp` raw states and task features with an explicit
 RBF or Matern-5/2 kernel (AMF-GP).
 
+``pip install amf-selector`` installs the ``amf-selector`` binary with the package
+(:func:`selector_process` starts it without configuration); ``python -m amf_selector --version``
+prints the versions of both and the wire protocol they speak.
+
 The same request can be stored with :func:`save_request` and ranked offline with
 ``amf-selector rank --input request.npz --output ranking.json`` (read back with
 :func:`load_ranking`).
 """
 
+from ._install import package_version
 from .client import Client, RequestLoan, Session
 from .errors import (
     ProtocolError,
@@ -39,14 +44,17 @@ from .errors import (
 from .npz import load_request, save_request
 from .process import default_selector_binary, selector_process
 from .result import Ranking, Sampling, TaskDiagnostics, load_ranking
-from .wire import Kernel, Objective
+from .wire import PROTOCOL_VERSION, Kernel, Objective
 
-__version__ = "0.1.0"
+#: The package's version: the Rust workspace's (one number for the wheel, both crates and the
+#: ``amf-selector`` binary, whose ``--version`` prints it with the wire protocol version).
+__version__ = package_version()
 
 __all__ = [
     "Client",
     "Kernel",
     "Objective",
+    "PROTOCOL_VERSION",
     "ProtocolError",
     "Ranking",
     "default_selector_binary",

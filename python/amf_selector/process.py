@@ -19,30 +19,41 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
+from ._install import BINARY_NAME, checkout_root, installed_binary
+
 __all__ = ["default_selector_binary", "selector_process"]
 
-#: The repository root when the package is used from a checkout (``pip install -e ./python``).
-_REPO = Path(__file__).resolve().parents[2]
 #: Lines of the selector's log kept for the error of a failed start.
 _LOG_TAIL = 50
 
 
 def default_selector_binary() -> Path:
-    """Return ``$AMF_SELECTOR_BIN``, else the checkout's ``target/release/amf-selector``, else PATH.
+    """Return the selector binary a script should start.
+
+    In this order: ``$AMF_SELECTOR_BIN`` (an explicit override); in a checkout of the
+    repository, its ``target/release/amf-selector`` (the freshest build there); the binary
+    installed with this package (``pip install amf-selector`` carries it); ``amf-selector`` on
+    ``PATH``.
 
     Returns
     -------
     pathlib.Path
-        The path found (the checkout's path when none exists, so errors can name it).
+        The path found; when there is none, the path that was expected (so errors can name it).
     """
     env = os.environ.get("AMF_SELECTOR_BIN")
     if env:
         return Path(env)
-    built = _REPO / "target" / "release" / "amf-selector"
-    if built.is_file():
+    root = checkout_root()
+    built = root / "target" / "release" / BINARY_NAME if root is not None else None
+    if built is not None and built.is_file():
         return built
-    found = shutil.which("amf-selector")
-    return Path(found) if found else built
+    installed = installed_binary()
+    if installed is not None:
+        return installed
+    found = shutil.which(BINARY_NAME)
+    if found:
+        return Path(found)
+    return built if built is not None else Path(BINARY_NAME)
 
 
 @contextmanager
@@ -87,8 +98,10 @@ def selector_process(
     binary = binary or default_selector_binary()
     if not (binary.is_file() and os.access(binary, os.X_OK)):
         raise FileNotFoundError(
-            f"selector binary {binary} is missing: build it with `cargo build --release` in "
-            f"{_REPO}, or set AMF_SELECTOR_BIN (or pass the --instance of a running selector)"
+            f"selector binary {binary} is missing: install the package's wheel (`pip install "
+            "amf-selector`, or `pip install ./python` in a checkout, which builds it), or run "
+            "`cargo build --release` in the checkout, or set AMF_SELECTOR_BIN (or pass the "
+            "--instance of a running selector)"
         )
     instance = instance or f"amf-{os.getpid()}-{uuid.uuid4().hex[:6]}"
     with tempfile.TemporaryDirectory(prefix="amf-selector-") as scratch:

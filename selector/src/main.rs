@@ -8,7 +8,7 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 use std::time::Instant;
 
-use clap::{Parser, Subcommand};
+use clap::{CommandFactory, FromArgMatches, Parser, Subcommand};
 
 use amf_selector::config::Config;
 use amf_selector::{offline, serve};
@@ -138,9 +138,25 @@ fn run(cli: Cli, entered: Instant) -> Result<(), Box<dyn std::error::Error>> {
     Ok(())
 }
 
+/// What `--version` prints after the name: the crate's version (the workspace's, which the
+/// Python wheel shares) and the wire protocol version, which clients must match.
+fn version_text() -> &'static str {
+    // Built once per process; clap keeps a `&'static str` (its owned strings need a feature).
+    Box::leak(
+        format!(
+            "{} (wire protocol {})",
+            env!("CARGO_PKG_VERSION"),
+            amf_bridge::wire::PROTOCOL_VERSION
+        )
+        .into_boxed_str(),
+    )
+}
+
 fn main() -> ExitCode {
     let entered = Instant::now();
-    match run(Cli::parse(), entered) {
+    let matches = Cli::command().version(version_text()).get_matches();
+    let cli = Cli::from_arg_matches(&matches).unwrap_or_else(|e| e.exit());
+    match run(cli, entered) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
             eprintln!("amf-selector: {e}");
