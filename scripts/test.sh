@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
 # The whole test suite, as CI runs it: set-up, Rust lints, Rust unit and multi-process tests,
 # pytest (which includes the ruff lint and format checks of all Python code) in .venv and, for the
-# PyTorch producer, in .venv-torch, the wheel's smoke test in a fresh virtual environment, and a
-# bounded fuzz run.
+# PyTorch producer, in .venv-torch, the API docs, the wheel's smoke test in a fresh virtual
+# environment, and a bounded fuzz run.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh
@@ -22,8 +22,9 @@ if [ -x .venv-torch/bin/python ]; then
 else
   echo "==> skipping tests/torch: no .venv-torch (scripts/setup.sh makes it with Python >= 3.12)"
 fi
-# The wheel works on its own: built from this clone, installed into a fresh virtual
-# environment, served and ranked from there.
+# The API documentation builds without warnings (rustdoc, pdoc), and the wheel works on its own:
+# built from this clone, installed into a fresh virtual environment, served and ranked from there.
+bash scripts/docs.sh
 bash scripts/wheel_smoke.sh
 # A bounded fuzz run of the wire decoders (zero crashes to pass); ~7 min from a clean clone, most
 # of it building cargo-fuzz and the instrumented targets. AMF_FUZZ_SECONDS=0 skips it.

@@ -1,0 +1,43 @@
+#!/usr/bin/env bash
+# API documentation: rustdoc of the amf-bridge and amf-selector crates (every public item
+# documented: missing_docs is denied in both; every rustdoc warning is an error here) and the
+# Python API reference of amf_selector, generated from its numpy-style docstrings by pdoc.
+# Output: target/doc/amf_bridge/index.html, target/doc/amf_selector/index.html,
+# target/python-doc/index.html. Needs scripts/setup.sh first (.venv holds pdoc).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+echo "==> rustdoc: cargo doc --no-deps (both crates)"
+RUSTDOCFLAGS="${RUSTDOCFLAGS:-} -D warnings" cargo doc --release --no-deps --workspace --quiet
+
+echo "==> Python API reference: pdoc"
+# The package and each of its public modules and subpackages (pdoc descends into those itself;
+# the package's __all__ would hide them). A subpackage whose framework is not installed in .venv
+# (e.g. torch) is left out with a note; any other import error fails the build.
+modules=$(PDOC_ALLOW_EXEC=1 .venv/bin/python - <<'PY'
+import importlib
+import pkgutil
+import sys
+
+import amf_selector
+
+names = ["amf_selector"]
+for info in pkgutil.iter_modules(amf_selector.__path__, "amf_selector."):
+    if info.name.rsplit(".", 1)[-1].startswith("_"):
+        continue
+    try:
+        importlib.import_module(info.name)
+    except ModuleNotFoundError as err:
+        if (err.name or "").split(".")[0] == "amf_selector":
+            raise
+        print(f"    {info.name}: left out ({err.name} is not installed here)", file=sys.stderr)
+        continue
+    names.append(info.name)
+print(" ".join(names))
+PY
+)
+rm -rf target/python-doc
+# PDOC_ALLOW_EXEC: mujoco's glfw probe runs a subprocess at import, which pdoc blocks otherwise.
+# shellcheck disable=SC2086  # one word per module
+PDOC_ALLOW_EXEC=1 .venv/bin/python -m pdoc --docformat numpy --output-directory target/python-doc $modules
+echo "    target/doc/amf_selector/index.html, target/python-doc/index.html"
