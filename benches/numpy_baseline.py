@@ -1,7 +1,7 @@
 """W1 ranking: the best straightforward numpy implementation beside the selector, in one run.
 
-What a user would write instead of the selector: the same exact math (DESIGN.md section 3) in
-weight space, whitened, with numpy only (no scipy):
+What a user would write instead of the selector: the same exact math
+(docs/design.md#semantics-of-rank) in weight space, whitened, with numpy only (no scipy):
 
 * P = I + s^2 Phi_D^T Phi_D / rho^2 (float64 GEMM), L = ``np.linalg.cholesky(P)`` and an explicit
   L^-1 (``np.linalg.inv``; no ``solve_triangular`` without scipy), refactored after every pick;

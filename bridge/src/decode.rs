@@ -452,7 +452,7 @@ fn open_request<'a>(
 }
 
 /// Checks `header` and `payload` of a `pool` request completely and returns typed views into
-/// `payload` (DESIGN.md §3, "Pool request").
+/// `payload` (docs/design.md#pool-request).
 pub fn decode_pool_request<'a>(
     header: &'a RequestHeader,
     payload: &'a [u8],
@@ -541,7 +541,7 @@ pub fn decode_pool_request<'a>(
 }
 
 /// Checks `header` and `payload` of a `gp` request completely and returns typed views into
-/// `payload` (DESIGN.md §3, "GP request").
+/// `payload` (docs/design.md#gp-request).
 pub fn decode_gp_request<'a>(
     header: &'a RequestHeader,
     payload: &'a [u8],

@@ -81,7 +81,7 @@ impl RequestParams {
     }
 }
 
-/// The generic request of DESIGN.md §3 with owned arrays.
+/// The generic request (docs/design.md#the-rank-request) with owned arrays.
 #[derive(Debug, Clone, PartialEq)]
 pub struct RankRequest {
     /// `f32[n_D, d]`: states already demonstrated.
@@ -218,7 +218,7 @@ impl Default for GpOptions {
     }
 }
 
-/// The trajectory arrays shared by pool and GP requests (DESIGN.md §3).
+/// The trajectory arrays shared by pool and GP requests (docs/design.md#pool-request).
 #[derive(Debug, Clone, PartialEq)]
 pub struct TrajectoryArrays {
     /// `u32[S]`: trajectory of each pool state (non-decreasing).
@@ -251,7 +251,7 @@ fn finish(mut header: RequestHeader, w: SectionWriter) -> (RequestHeader, Vec<u6
     (header, payload)
 }
 
-/// The pool request of DESIGN.md §3 with owned arrays.
+/// The pool request (docs/design.md#pool-request) with owned arrays.
 #[derive(Debug, Clone, PartialEq)]
 pub struct PoolRequest {
     /// `f32[T, S, d]` in row-major order: pool state `s` paired with task `c` at row `c·S + s`.
@@ -295,7 +295,7 @@ impl PoolRequest {
     }
 }
 
-/// The GP request of DESIGN.md §3 with owned arrays.
+/// The GP request (docs/design.md#gp-request) with owned arrays.
 #[derive(Debug, Clone, PartialEq)]
 pub struct GpRequest {
     /// `f32[S, d_s]`.

@@ -36,7 +36,7 @@ impl<'a, T> MatrixView<'a, T> {
     }
 }
 
-/// The objective a `rank` request optimises (DESIGN.md §3).
+/// The objective a `rank` request optimises (docs/design.md#semantics-of-rank).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Objective {
@@ -128,7 +128,8 @@ impl Default for RankParams {
     }
 }
 
-/// A validated generic `rank` request (DESIGN.md §3), borrowed from its payload.
+/// A validated generic `rank` request (docs/design.md#the-rank-request), borrowed from its
+/// payload.
 ///
 /// Invariants established by validation: all matrices share `dim` columns and hold finite
 /// values; `targets.rows ≥ 1`; `candidate_block` is non-decreasing with every value `< n_blocks`
@@ -256,7 +257,7 @@ impl Default for GpParams {
     }
 }
 
-/// The trajectory pool shared by pool and GP requests (DESIGN.md §3, "Pool request").
+/// The trajectory pool shared by pool and GP requests (docs/design.md#pool-request).
 ///
 /// Invariants established by validation: `pool_traj` is non-decreasing, starts at 0 and steps
 /// by at most 1, so trajectory `i` owns a non-empty contiguous range of pool states and every
@@ -286,7 +287,7 @@ impl TrajectoryPool<'_> {
     }
 }
 
-/// A validated pool request (DESIGN.md §3), borrowed from its payload.
+/// A validated pool request (docs/design.md#pool-request), borrowed from its payload.
 ///
 /// Invariants established by validation, besides those of [`TrajectoryPool`]:
 /// `pool_embeddings` is `n_tasks × S × d` with `d ≥ 1`, finite; `conditioning`, when present,
@@ -341,7 +342,7 @@ pub struct ConditioningPairs<'a> {
     pub tasks: &'a [u32],
 }
 
-/// A validated GP request (DESIGN.md §3), borrowed from its payload.
+/// A validated GP request (docs/design.md#gp-request), borrowed from its payload.
 ///
 /// Invariants established by validation, besides those of [`TrajectoryPool`]: `pool_states`
 /// is `S × d_s` with `d_s ≥ 1`, `task_features` is `n_tasks × d_c` with `d_c ≥ 1`, both finite;

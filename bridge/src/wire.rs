@@ -184,16 +184,17 @@ impl DType {
 /// What a request asks for.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum RequestKind {
-    /// The generic request of DESIGN.md §3.
+    /// The generic request (docs/design.md#the-rank-request).
     Rank,
     /// Checks the envelope and the section table, does no math and answers with an empty
     /// success: a health check, and the probe of the transport benchmark.
     Ping,
-    /// The pool request of DESIGN.md §3: embeddings of a pool of trajectories re-paired with
-    /// every task; the selector computes the importance weights and reduces it to a `rank`.
+    /// The pool request (docs/design.md#pool-request): embeddings of a pool of trajectories
+    /// re-paired with every task; the selector computes the importance weights and reduces it
+    /// to a `rank`.
     Pool,
-    /// The GP request of DESIGN.md §3: raw pool states and task features with an explicit
-    /// product kernel (AMF-GP).
+    /// The GP request (docs/design.md#gp-request): raw pool states and task features with an
+    /// explicit product kernel (AMF-GP).
     Gp,
     /// Opens a stateful session: `conditioning` rows (possibly `[0, d]`, which fixes d),
     /// `noise_var`, `prior_var` and the kernel normaliser κ, fixed for the session's life
@@ -270,7 +271,7 @@ impl RequestKind {
 
 macro_rules! field_ids {
     ($($variant:ident = $code:literal, $name:literal;)*) => {
-        /// The named arrays and parameters of the wire contract (DESIGN.md §3).
+        /// The named arrays and parameters of the wire contract (docs/design.md#3-wire-contract).
         #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
         pub enum FieldId { $(#[doc = concat!("`", $name, "`.")] $variant,)* }
 

@@ -437,7 +437,9 @@ class Client:
         seed: int = 0,
         n_tasks: int | None = None,
     ) -> Ranking:
-        """Rank tasks by how much a demonstration of each would help (DESIGN.md section 3).
+        """Rank tasks by how much a demonstration of each would help.
+
+        The semantics are those of ``docs/design.md#semantics-of-rank``.
 
         Arrays may be numpy arrays or anything :func:`numpy.asarray` reads without help (CPU
         torch tensors, JAX arrays), of any real dtype and memory order: each is converted once,
@@ -654,7 +656,7 @@ class Client:
     ) -> Ranking:
         """Rank tasks from a pool of trajectories; the selector computes the importance weights.
 
-        The pool request of DESIGN.md section 3. With M trajectories (L_i states each) and
+        The pool request (docs/design.md#pool-request). With M trajectories (L_i states each) and
         T tasks, the selector weighs trajectory i for task c by the self-normalised importance
         weight ``w_i(c) = softmax_i(temperature * (traj_loglik[i, c] -
         traj_loglik[i, traj_task[i]]))`` (in log space), uses every pool state s paired with
@@ -758,7 +760,7 @@ class Client:
     ) -> Ranking:
         """Rank tasks with AMF-GP: an explicit kernel on raw states and task features.
 
-        The GP request of DESIGN.md section 3: the pool request of :meth:`rank_pool` (same
+        The GP request of ``docs/design.md#gp-request``: the pool request of :meth:`rank_pool` (same
         importance weights, targets and proxy blocks) with the product kernel
 
             k((s, c), (s', c')) = prior_var * k_s(|s - s'| / state_lengthscale)

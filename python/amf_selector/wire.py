@@ -208,7 +208,7 @@ _NUMPY_DTYPES = {DType.F32: "<f4", DType.U32: "<u4", DType.F64: "<f8"}
 class Kind(_WireEnum):
     """What a request asks for.
 
-    ``RANK`` is the generic request of DESIGN.md section 3; ``PING`` checks the envelope and the
+    ``RANK`` is the request of docs/design.md#the-rank-request; ``PING`` checks the envelope and the
     section table, does no math and answers with an empty success (a health check); ``POOL``
     is the pool request (embeddings of a trajectory pool, importance weights computed by the
     selector) and ``GP`` the GP request (raw states, task features and an explicit kernel).
@@ -237,7 +237,7 @@ class Kernel(_WireEnum):
 
 
 class Field(_WireEnum):
-    """The named arrays and parameters of the wire contract (DESIGN.md section 3)."""
+    """The named arrays and parameters of the wire contract (docs/design.md#3-wire-contract)."""
 
     # Request arrays.
     CONDITIONING = 1
@@ -321,7 +321,7 @@ class ErrorCode(_WireEnum):
 
 
 class Objective(_WireEnum):
-    """The objective a ``rank`` request optimises (DESIGN.md section 3)."""
+    """The objective a ``rank`` request optimises (docs/design.md#semantics-of-rank)."""
 
     AMF = 0
     VTL = 1
@@ -358,7 +358,7 @@ REQUEST_SECTIONS: tuple[SectionSpec, ...] = (
     SectionSpec(Field.TASK_COUNTS, DType.U32, ("T",)),
 )
 
-#: Arrays of a pool request (DESIGN.md section 3, "Pool request"), in payload order.
+#: Arrays of a pool request (docs/design.md#pool-request), in payload order.
 POOL_SECTIONS: tuple[SectionSpec, ...] = (
     SectionSpec(Field.CONDITIONING, DType.F32, ("n_D", "d")),
     SectionSpec(Field.TASK_COUNTS, DType.U32, ("T",)),
@@ -369,7 +369,7 @@ POOL_SECTIONS: tuple[SectionSpec, ...] = (
     SectionSpec(Field.TASK_WEIGHTS, DType.F32, ("T",)),
 )
 
-#: Arrays of a GP request (DESIGN.md section 3, "GP request"), in payload order.
+#: Arrays of a GP request (docs/design.md#gp-request), in payload order.
 GP_SECTIONS: tuple[SectionSpec, ...] = (
     SectionSpec(Field.TASK_COUNTS, DType.U32, ("T",)),
     SectionSpec(Field.POOL_TRAJ, DType.U32, ("S",)),

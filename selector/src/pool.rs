@@ -1,5 +1,5 @@
-//! Pool requests (DESIGN.md §3, "Pool request"): self-normalised importance weights over a pool
-//! of trajectories, and the reduction of a pool (or GP) request to a generic `rank` request.
+//! Pool requests (docs/design.md#pool-request): self-normalised importance weights over a
+//! pool of trajectories, and the reduction of a pool (or GP) request to a generic `rank` request.
 //!
 //! The reduction, with M trajectories, S pool states, T tasks and L_i the states of trajectory i:
 //!

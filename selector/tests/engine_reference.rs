@@ -1,8 +1,8 @@
 //! The engine against an independent brute-force reference.
 //!
-//! The reference is written from DESIGN.md §3 alone, in *function space*, with nalgebra's
-//! dense Cholesky and triangular solve (no linear algebra shared with the engine, which uses
-//! faer): it builds the kernel matrix k = σ_p²/κ·φᵀφ' over conditioning ∪
+//! The reference is written from docs/design.md#semantics-of-rank alone, in *function space*,
+//! with nalgebra's dense Cholesky and triangular solve (no linear algebra shared with the
+//! engine, which uses faer): it builds the kernel matrix k = σ_p²/κ·φᵀφ' over conditioning ∪
 //! candidates ∪ targets explicitly and computes v(x) = k(x,x) − k_xS (K_SS + ρ²I)⁻¹ k_Sx for
 //! every conditioning set S it needs, re-running the greedy loop itself. The engine works in
 //! weight or function space with faer, f64 or f32 cross products, 1 or more threads;

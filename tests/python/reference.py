@@ -1,4 +1,4 @@
-"""An independent brute-force reference of the ``rank`` semantics of DESIGN.md section 3.
+"""An independent brute-force reference of the semantics of docs/design.md#semantics-of-rank.
 
 Dense float64 linear algebra in function space: explicit kernel matrices, posterior variances by
 ``numpy.linalg.solve``, one full recomputation per block and per greedy step. Slow and simple on
@@ -19,7 +19,8 @@ means something.
   after each pick, the rows of the picked task's highest-weight block (ties: the first) join the
   conditioning and every score is recomputed.
 
-Pool and GP requests (``reference_pool``, ``reference_gp``), from DESIGN.md section 3 alone:
+Pool and GP requests (``reference_pool``, ``reference_gp``), from docs/design.md#pool-request
+and docs/design.md#gp-request alone:
 
 * ``log w_i(c) = tau * (traj_loglik[i, c] - traj_loglik[i, traj_task[i]])``, ``w(c)`` = softmax
   over the trajectories i (log-sum-exp in float64); ESS ``1 / sum_i w_i(c)**2``.
@@ -251,7 +252,7 @@ def _rank_core(
             bs = blocks_of[c]
             w = blk_weight[bs]
             if np.sum(w) == 0:
-                # Not defined by DESIGN.md (0/0); the selector averages the blocks equally.
+                # 0/0: docs/design.md#semantics-of-rank takes the plain mean of the blocks.
                 w = np.ones(len(bs))
             scores[c] = float(np.sum(w * gains[bs]) / np.sum(w))
         return scores

@@ -1,4 +1,4 @@
-"""The reference on its own: closed forms and invariants of DESIGN.md section 3.
+"""The reference on its own: closed forms and invariants of docs/design.md#semantics-of-rank.
 
 These run without a selector, so the reference is trusted before it judges the selector.
 """

@@ -149,7 +149,7 @@ def per_sample_reference(
 
 
 def gaussian_row_loss(mean: torch.Tensor, log_std: torch.Tensor, label: str, action, noise):
-    """Return one row's loss (or Fisher surrogate), written from the formulas of DESIGN.md §1."""
+    """Return one row's loss (or Fisher surrogate), from docs/design.md#embeddings-amf-nn."""
     std = torch.exp(log_std)
     if label == "expected":
         # d/dtheta of sum_i mean_i / sigma_i + sqrt(2) log_std_i, coefficients held fixed.

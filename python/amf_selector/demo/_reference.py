@@ -1,6 +1,6 @@
 """A small dense numpy implementation of the selector's GP request, for checking the demo.
 
-It follows DESIGN.md section 3 ("Pool request", "GP request") literally: self-normalised
+It follows docs/design.md#pool-request and docs/design.md#gp-request literally: self-normalised
 importance weights from ``traj_loglik``, target rows ``(state, task)`` weighted
 ``mu(c) * w_traj(c) / L_traj``, one block per pool trajectory re-paired with each candidate task,
 the product RBF kernel, exact posterior variances, greedy batches. It exists so that the demo can

@@ -11,7 +11,7 @@ the real selector over shared memory.
 * **Expert** (:class:`PDExpert`): a critically damped PD controller toward the goal plus
   Gaussian action noise (std 0.1); it succeeds ~100% of the time.
 * **Policy** (:class:`GPPolicy`): behavioral cloning by exact GP regression, one GP per action
-  dimension sharing the product RBF kernel of the selector (DESIGN.md section 3)
+  dimension sharing the product RBF kernel of the selector (docs/design.md#gp-request)
   ``k((s,c),(s',c')) = sigma_p^2 exp(-|s-s'|^2 / 2 l_s^2) exp(-|f_c-f_c'|^2 / 2 l_c^2)``, on
   every 4th state of each demonstration. As a stochastic policy it is Gaussian,
   ``pi(a|s,c) = N(mean(s,c), var(s,c) + rho^2)``; that likelihood gives the importance weights.

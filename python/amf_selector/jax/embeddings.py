@@ -2,7 +2,7 @@
 
 AMF-NN uses the kernel ``k(x, x') = prior_var * phi(x) . phi(x')`` where ``phi(x)`` is the
 gradient of the behavioural-cloning loss at state ``x`` w.r.t. the parameters of the policy's
-last layer (DESIGN.md section 1). This module computes ``phi`` for a batch of states:
+last layer (docs/design.md#embeddings-amf-nn). This module computes ``phi`` for a batch of states:
 
 * a **closed form** for the dense Gaussian head of :func:`dense_gaussian_head` (a mean layer
   ``mu = h @ W + b`` and a log standard deviation that is either a dense layer of ``h`` or a
@@ -11,7 +11,7 @@ last layer (DESIGN.md section 1). This module computes ``phi`` for a batch of st
   which equals per-sample :func:`jax.grad` and, for the dense Gaussian head, the closed form.
 
 Three labels are offered, because the squared-error gradient at the policy's own prediction is
-zero (the pitfall of DESIGN.md section 1):
+zero (the pitfall of docs/design.md#embeddings-amf-nn):
 
 ``"expected"`` (the default)
     The deterministic Fisher form: for each output unit i the mean coefficient ``1 / sigma_i``

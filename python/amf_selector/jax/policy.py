@@ -5,7 +5,8 @@ layer input ``h`` and a :func:`~amf_selector.jax.embeddings.dense_gaussian_head`
 (``params = {"torso": [...], "head": {...}}``), so :class:`~amf_selector.jax.Embedder` embeds it
 with ``Embedder(mlp_features)``.
 
-Forgetting is held off by the adaptive prior of DESIGN.md section 1: the fine-tuned policy is
+Forgetting is held off by the adaptive prior (docs/design.md#forgetting-the-adaptive-prior):
+the fine-tuned policy is
 the mixture
 
     pi(a | s, c) = alpha(c) * pi_theta(a | s, c) + (1 - alpha(c)) * pi_0(a | s, c)

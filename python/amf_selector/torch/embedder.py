@@ -2,8 +2,8 @@
 
 AMF-NN ranks tasks with the kernel ``k(x, x') = prior_var * phi(x) . phi(x')`` where ``phi(x)``
 is the gradient of the behavioural-cloning loss at state ``x`` (a state paired with a task)
-w.r.t. the parameters of the policy's last layer (DESIGN.md section 1). :class:`Embedder`
-computes ``phi`` for a batch:
+w.r.t. the parameters of the policy's last layer (docs/design.md#embeddings-amf-nn).
+:class:`Embedder` computes ``phi`` for a batch:
 
 1. one batched forward of the model under ``torch.no_grad`` with a hook on the head
    (:mod:`~amf_selector.torch.head`), which records the head's input ``x`` and output ``z``;

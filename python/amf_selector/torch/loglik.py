@@ -2,8 +2,8 @@
 
 A pool request (:meth:`amf_selector.Client.rank_pool`) re-weights every collected trajectory
 ``i`` for every task ``c`` by ``log w_i(c) = traj_loglik[i, c] - traj_loglik[i, own task]``
-(DESIGN.md section 3), where ``traj_loglik[i, c] = sum_t log pi(a_t | s_t, c)``: the policy's
-log-likelihood of the trajectory's actions with its states re-paired with task ``c``.
+(docs/design.md#pool-request), where ``traj_loglik[i, c] = sum_t log pi(a_t | s_t, c)``:
+the policy's log-likelihood of the trajectory's actions with its states re-paired with task ``c``.
 :func:`trajectory_log_likelihoods` computes the whole ``[M, T]`` matrix in batched forwards
 (every task of a chunk of trajectories in one call) under ``torch.no_grad``.
 """

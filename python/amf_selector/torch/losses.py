@@ -12,8 +12,8 @@ weight of the reduction and the mask, see :func:`element_weights`):
   per-sample gradient of the loss;
 * ``expected``: ``c`` is the square root of the per-element Fisher information, so the
   embedding is deterministic and its squared norm is the expected squared norm of the loss's
-  output gradient under the policy's own actions (DESIGN.md section 1; the JAX side's
-  convention).
+  output gradient under the policy's own actions (docs/design.md#embeddings-amf-nn; the JAX
+  side's convention).
 
 =========================  ======================  =================  ======================
 loss (per element)         ``demo`` at action a    ``sampled``        ``expected``

@@ -1,8 +1,8 @@
 """The adaptive prior of a torch Gaussian policy: ``pi = alpha(c) pi_theta + (1 - alpha(c)) pi_0``.
 
 Fine-tuning on a few demonstrations of the picked tasks makes a policy forget the others. The
-adaptive prior (DESIGN.md section 1; the JAX side's :mod:`amf_selector.jax.policy`) holds
-that off: the fine-tuned policy is the mixture
+adaptive prior (docs/design.md#forgetting-the-adaptive-prior; the JAX side's
+:mod:`amf_selector.jax.policy`) holds that off: the fine-tuned policy is the mixture
 
     pi(a | s, c) = alpha(c) * pi_theta(a | s, c) + (1 - alpha(c)) * pi_0(a | s, c)
 

@@ -1,7 +1,7 @@
 //! The engine's error type: what went wrong, which request field it concerns, and why.
 //!
 //! The service turns these into a response status plus a message naming the offending field
-//! (DESIGN.md §3, "on error a code and a message naming the offending field"), so every error
+//! (docs/design.md#errors: a code, the field it is about and a message), so every error
 //! carries a stable `field` name from the wire contract rather than an internal variable name.
 
 use std::fmt;

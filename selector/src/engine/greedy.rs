@@ -1,7 +1,7 @@
 //! Choosing the batch: greedy conditioning for the information objectives, and the `uniform`
 //! and `rebalance` baselines.
 //!
-//! Greedy (DESIGN.md §1 "Batches"): score all tasks, pick the best, condition the posterior on
+//! Greedy (docs/design.md#batches): score all tasks, pick the best, condition the posterior on
 //! the rows of its highest-weight proxy block (no labels are needed: the posterior variance
 //! does not depend on them), re-score, repeat. A task may be picked again; its gain has
 //! shrunk because its own block is now observed.

@@ -1,4 +1,4 @@
-//! The linear kernel of DESIGN.md §3 as explicit features.
+//! The linear kernel of docs/design.md#semantics-of-rank as explicit features.
 //!
 //! k(x, x') = σ_p²·φ(x)ᵀφ(x')/κ is the inner product of ψ(x) = sqrt(σ_p²/κ)·φ(x), so the engine
 //! never evaluates k: it scales each f32 row once, on the fly, as it converts it to f64 for the

@@ -1,5 +1,5 @@
 //! The exact engine of amf-selector: a validated [`RankRequestView`] in, a [`RankOutcome`] out,
-//! with the semantics of DESIGN.md §3.
+//! with the semantics of docs/design.md#semantics-of-rank.
 //!
 //! Formulation: with kernel features ψ = sqrt(σ_p²/κ)·φ, the GP is a Bayesian linear model
 //! whose posterior after observed rows O has precision P = I + Ψ_OᵀΨ_O/ρ², and the posterior
@@ -92,7 +92,8 @@ pub use session::{kappa_of, SessionPosterior};
 use posterior::Posterior;
 use problem::Problem;
 
-/// Ranks the tasks of a validated request and chooses its batch (DESIGN.md §3).
+/// Ranks the tasks of a validated request and chooses its batch
+/// (docs/design.md#semantics-of-rank).
 ///
 /// Fills `timings.compute_us`; the caller owns the other timings. Errors are returned, never
 /// panicked: `InvalidInput` when the request makes the kernel or the weights undefined (zero

@@ -3,7 +3,8 @@
 //! for f32, in round-off, see [`super::cross`]).
 //!
 //! The cost model counts floating-point operations of the phases that differ between the
-//! two spaces (DESIGN.md §1 "Cost, exact"), with n_k = n_D + k·m observed rows at step k:
+//! two spaces (docs/design.md#cost-of-an-exact-ranking), with n_k = n_D + k·m observed rows at
+//! step k:
 //!
 //! | phase | weight space | function space |
 //! |---|---|---|

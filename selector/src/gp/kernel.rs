@@ -1,4 +1,4 @@
-//! The product kernel of GP requests (DESIGN.md §3, "GP request"):
+//! The product kernel of GP requests (docs/design.md#gp-request):
 //!
 //! ```text
 //! k((s, c), (s', c')) = σ_p² · k_s(‖s − s'‖/ℓ_s) · k_c(‖f_c − f_c'‖/ℓ_c)

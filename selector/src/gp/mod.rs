@@ -1,5 +1,5 @@
-//! GP requests (AMF-GP, DESIGN.md §3): an explicit product kernel over (state, task) pairs,
-//! turned into exact finite features for the linear-kernel engine.
+//! GP requests (AMF-GP, docs/design.md#gp-request): an explicit product kernel over (state,
+//! task) pairs, turned into exact finite features for the linear-kernel engine.
 //!
 //! Every row the reduced request needs is a pair: a pool state s paired with a task c (the
 //! targets, the candidates and the default conditioning are all among the T·S pairs), or an

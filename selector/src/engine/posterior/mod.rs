@@ -8,7 +8,7 @@
 //!
 //! Everything the engine needs is a product with P⁻¹ (see [`super::candidates`] and
 //! [`super::variances`]). Two exact ways to apply it, chosen by [`super::plan`] from the
-//! sizes (DESIGN.md §1 "Cost, exact"):
+//! sizes (docs/design.md#cost-of-an-exact-ranking):
 //!
 //! * [`weight`]: the d×d Cholesky factor P = L Lᵀ, O(n_D d² + d³) to build, d² per applied
 //!   column; a pick is a rank-m update of L (no refactorisation).
