@@ -36,6 +36,11 @@ pub struct ServiceConfig {
     pub cleanup_interval_ms: u64,
     /// Directory backing iceoryx2 shared memory, checked for free space at start-up.
     pub shm_dir: PathBuf,
+    /// After each answer, keep polling for the next request this many microseconds before
+    /// blocking (0: never poll). A client that sends again within the window is served without
+    /// a scheduler wake-up; the cost is up to this much CPU time per answer, taken from a core
+    /// the producer may want.
+    pub spin_us: u64,
 }
 
 impl Default for ServiceConfig {
@@ -45,6 +50,7 @@ impl Default for ServiceConfig {
             qos: Qos::default(),
             cleanup_interval_ms: 1000,
             shm_dir: PathBuf::from("/dev/shm"),
+            spin_us: DEFAULT_SPIN_US,
         }
     }
 }
@@ -92,6 +98,24 @@ pub const MAX_CONFIG_BYTES: u64 = 1 << 20;
 
 /// Longest accepted `service.cleanup_interval_ms`.
 pub const MAX_CLEANUP_INTERVAL_MS: u64 = 60_000;
+
+/// Default `service.spin_us`.
+pub const DEFAULT_SPIN_US: u64 = 100;
+
+/// Longest accepted `service.spin_us`: beyond a few milliseconds polling no longer saves a
+/// wake-up worth its CPU time.
+pub const MAX_SPIN_US: u64 = 10_000;
+
+impl ServiceConfig {
+    /// The polling window after each answer; a busy selector still returns to its event loop
+    /// (clean-up tick, signals) at least once per clean-up interval.
+    pub fn spin_window(&self) -> crate::spin::SpinWindow {
+        crate::spin::SpinWindow::new(
+            std::time::Duration::from_micros(self.spin_us),
+            std::time::Duration::from_millis(self.cleanup_interval_ms),
+        )
+    }
+}
 
 /// Reads a configuration file: a regular file (after symbolic links) of at most
 /// [`MAX_CONFIG_BYTES`]; devices, FIFOs and directories are refused before they are opened
@@ -178,6 +202,12 @@ impl Config {
                 shm.display()
             ));
         }
+        if self.service.spin_us > MAX_SPIN_US {
+            return Err(format!(
+                "service.spin_us is {}; the limit is {MAX_SPIN_US} (0 turns polling off)",
+                self.service.spin_us
+            ));
+        }
         if self.service.cleanup_interval_ms > MAX_CLEANUP_INTERVAL_MS {
             return Err(format!(
                 "service.cleanup_interval_ms is {}; the limit is {MAX_CLEANUP_INTERVAL_MS} (dead \
@@ -262,6 +292,7 @@ mod tests {
                 "[service]\ncleanup_interval_ms = 3600000\n",
                 "limit is 60000",
             ),
+            ("[service]\nspin_us = 10001\n", "service.spin_us"),
             (
                 "[engine]\nexact_budget_gflop = -1.0\n",
                 "engine.exact_budget_gflop",

@@ -15,3 +15,4 @@ pub mod offline;
 pub mod pool;
 pub mod serve;
 pub mod session;
+pub mod spin;

@@ -1,6 +1,6 @@
-//! The long-lived service: blocks in an iceoryx2 WaitSet, answers every request, cleans up after
-//! crashed clients, and shuts down cleanly on SIGINT/SIGTERM (dropping the ports removes the
-//! shared-memory files).
+//! The long-lived service: blocks in an iceoryx2 WaitSet, answers every request (polling briefly
+//! for the next one after each answer, `[service] spin_us`), cleans up after crashed clients, and
+//! shuts down cleanly on SIGINT/SIGTERM (dropping the ports removes the shared-memory files).
 
 use std::io::Write;
 use std::path::Path;
@@ -126,7 +126,8 @@ pub fn serve(config: &Config) -> Result<(), ServeError> {
         .attach_interval(Duration::from_millis(service.cleanup_interval_ms))
         .map_err(|e| ServeError::Iceoryx(format!("cannot attach interval: {e:?}")))?;
 
-    tracing::info!(instance = %service.instance, service = %ports.names.rank, threads = config.engine.threads, "serving");
+    let mut spin = service.spin_window();
+    tracing::info!(instance = %service.instance, service = %ports.names.rank, threads = config.engine.threads, spin_us = service.spin_us, "serving");
     println!("ready instance={}", service.instance);
     let _ = std::io::stdout().flush();
 
@@ -136,17 +137,32 @@ pub fn serve(config: &Config) -> Result<(), ServeError> {
         if terminate.load(Ordering::Relaxed) {
             return CallbackProgression::Stop;
         }
+        let mut served = 0;
         if id.has_event_from(&requests) {
             // Drain the listener or the WaitSet fires again at once.
             let _ = ports.request_ready.try_wait(|_| {});
-            answered += serve_pending(&ports, &handler, &service.shm_dir, &mut sessions);
+            served = serve_pending(&ports, &handler, &service.shm_dir, &mut sessions);
         } else if id.has_event_from(&cleanup_tick) {
             log_cleanup(node.try_cleanup_dead_nodes());
             // A notification lost to a crashed client must not strand a request.
-            answered += serve_pending(&ports, &handler, &service.shm_dir, &mut sessions);
+            served = serve_pending(&ports, &handler, &service.shm_dir, &mut sessions);
             // After the clean-up a killed client's port is gone from the service: its
             // sessions go with it, within one interval of its death.
             sweep_sessions(&ports, &mut sessions);
+        }
+        if served > 0 {
+            // The client that was just answered is likely to ask again soon: stay awake.
+            served += spin.run(
+                &terminate,
+                || serve_pending(&ports, &handler, &service.shm_dir, &mut sessions),
+                || {
+                    let _ = ports.request_ready.try_wait(|_| {});
+                },
+            );
+        }
+        answered += served;
+        if terminate.load(Ordering::Relaxed) {
+            return CallbackProgression::Stop;
         }
         CallbackProgression::Continue
     };
