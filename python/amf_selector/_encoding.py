@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 
 from .errors import ProtocolError, RequestRejected
-from .result import Ranking, Sampling, TaskDiagnostics
+from .result import Ranking, Sampling, TaskDiagnostics, built
 from .wire import (
     KIND_SECTIONS,
     MAX_NDIM,
@@ -155,19 +155,24 @@ def as_array(name: str, value: Any) -> np.ndarray:
                 f"{name} must be a {expected_text(name)} of non-negative integers (an integer "
                 f"dtype); got dtype {array.dtype}"
             )
-        if array.size:
-            low, high = int(array.min()), int(array.max())
-            if low < 0:
-                raise ValueError(
-                    f"{name} must be a {expected_text(name)} of non-negative integers; "
-                    f"got minimum {low}"
-                )
-            if high >= U32_LIMIT:
-                raise ValueError(
-                    f"{name} must be a {expected_text(name)} with values < 2**32; "
-                    f"got maximum {high}"
-                )
+        # Only what the dtype cannot rule out is checked (uint8..uint32 need no scan), in one
+        # pass: the OR of all values is negative or >= 2**32 exactly when some value is.
+        if array.size and (kind == "i" or array.dtype.itemsize > 4):
+            bits = int(np.bitwise_or.reduce(array, axis=None))
+            if not 0 <= bits < U32_LIMIT:
+                _raise_out_of_u32(name, array)
     return array
+
+
+def _raise_out_of_u32(name: str, array: np.ndarray) -> None:
+    low, high = int(array.min()), int(array.max())
+    if low < 0:
+        raise ValueError(
+            f"{name} must be a {expected_text(name)} of non-negative integers; got minimum {low}"
+        )
+    raise ValueError(
+        f"{name} must be a {expected_text(name)} with values < 2**32; got maximum {high}"
+    )
 
 
 def prepare_arrays(fields: Mapping[str, Any], kind: Kind = Kind.RANK) -> dict[str, np.ndarray]:
@@ -530,23 +535,36 @@ def byte_view(address: int, nbytes: int) -> np.ndarray:
     return np.frombuffer(buffer, dtype=np.uint8)
 
 
+def padding(layout: Layout) -> tuple[tuple[int, int], ...]:
+    """Return the byte ranges ``(start, stop)`` of a payload that no section covers.
+
+    They lie between sections (alignment) and after the last one up to the word boundary; a
+    request zeroes them so that nothing uninitialised leaves the process.
+    """
+    gaps = []
+    end = 0
+    for section in layout.sections:
+        if section.offset > end:
+            gaps.append((end, section.offset))
+        end = section.offset + section.nbytes
+    total = layout.n_words * PAYLOAD_WORD_BYTES
+    if total > end:
+        gaps.append((end, total))
+    return tuple(gaps)
+
+
 def section_views(address: int, layout: Layout) -> dict[str, np.ndarray]:
     """Return typed writable numpy views of every section of a payload at ``address``.
 
-    Also zeroes the padding between sections and after the last one (up to the word boundary),
-    so nothing uninitialised leaves the process.
+    Also zeroes the :func:`padding` between sections and after the last one, so nothing
+    uninitialised leaves the process.
     """
+    for start, stop in padding(layout):
+        byte_view(address + start, stop - start)[:] = 0
     views: dict[str, np.ndarray] = {}
-    end = 0
-    total = layout.n_words * PAYLOAD_WORD_BYTES
     for section in layout.sections:
-        if section.offset > end:
-            byte_view(address + end, section.offset - end)[:] = 0
         raw = byte_view(address + section.offset, section.nbytes)
         views[section.name] = raw.view(section.dtype.numpy).reshape(section.shape)
-        end = section.offset + section.nbytes
-    if total > end:
-        byte_view(address + end, total - end)[:] = 0
     return views
 
 
@@ -612,6 +630,187 @@ def decode_ack(
     return round_trip
 
 
+@dataclass(frozen=True)
+class _Placed:
+    """Where one response array lies in the payload."""
+
+    dtype: np.dtype
+    offset: int
+    count: int
+    shape: tuple[int, ...]
+
+
+@dataclass(frozen=True, eq=False)
+class ResponsePlan:
+    """The validated structure of a ranking answer: which array lies where, of what shape.
+
+    It depends only on the response header's section table, ``payload_bytes`` and ``mode``, so
+    a client may keep it for later answers with byte-identical tables (see
+    :class:`amf_selector._plans.ResponseReader`); :meth:`read` then only copies values.
+    """
+
+    payload_bytes: int
+    mode: Mode
+    arrays: dict[Field, _Placed]
+
+    def read(
+        self,
+        payload: Any,
+        *,
+        decode_seconds: float,
+        compute_seconds: float,
+        encode_seconds: float,
+        request_id: int,
+        round_trip: float,
+    ) -> Ranking:
+        """Build the :class:`Ranking` from a private copy of the payload's bytes.
+
+        Parameters
+        ----------
+        payload : bytearray
+            At least ``payload_bytes`` bytes copied out of the response; the result's arrays
+            are views of it, so it must not be reused.
+        decode_seconds, compute_seconds, encode_seconds : float
+            The selector's timings from the response header.
+        request_id : int
+            The id of the request answered.
+        round_trip : float
+            Seconds from send to receipt, measured by the client.
+        """
+        arrays = self.arrays
+
+        def array(field: Field) -> np.ndarray:
+            placed = arrays[field]
+            return np.frombuffer(payload, placed.dtype, placed.count, placed.offset)
+
+        def scalar(field: Field) -> float | int | None:
+            placed = arrays.get(field)
+            if placed is None:
+                return None
+            return np.frombuffer(payload, placed.dtype, 1, placed.offset)[0].item()
+
+        residual = scalar(Field.KERNEL_RESIDUAL)
+        rank = scalar(Field.FEATURE_RANK)
+        sampling = None
+        if self.mode is Mode.SAMPLED:
+            sampling = built(
+                Sampling,
+                sampled_targets=int(scalar(Field.SAMPLED_TARGETS)),  # type: ignore[arg-type]
+                total_targets=int(scalar(Field.TOTAL_TARGETS)),  # type: ignore[arg-type]
+                score_stderr=array(Field.SCORE_STDERR),
+                top_pick_confidence=float(scalar(Field.TOP_PICK_CONFIDENCE)),  # type: ignore[arg-type]
+            )
+        return built(
+            Ranking,
+            tasks=array(Field.RANKING_TASK),
+            scores=array(Field.RANKING_SCORE),
+            picks=array(Field.PICKS),
+            diagnostics=built(
+                TaskDiagnostics,
+                mean_posterior_variance=array(Field.DIAG_MEAN_VARIANCE),
+                effective_sample_size=array(Field.DIAG_EFFECTIVE_SAMPLE_SIZE),
+                n_targets=array(Field.DIAG_TARGET_COUNT),
+            ),
+            mode=self.mode.wire_name,
+            sampling=sampling,
+            timings={
+                "decode": float(decode_seconds),
+                "compute": float(compute_seconds),
+                "encode": float(encode_seconds),
+                "round_trip": float(round_trip),
+            },
+            request_id=int(request_id),
+            kernel_residual=math.nan if residual is None else float(residual),
+            feature_rank=None if rank is None else int(rank),
+        )
+
+
+def response_plan(header: ResponseHeader) -> ResponsePlan:
+    """Validate the section table of a ranking answer and say where each array lies.
+
+    Checks every entry (known field and dtype, no duplicates, ``ndim``, ``nbytes`` equal to the
+    shape's, inside ``payload_bytes``, aligned to its dtype) and that the arrays a ranking needs
+    are there with the right dtypes and matching lengths (the sampled ones in ``mode`` 1).
+
+    Raises
+    ------
+    ProtocolError
+        If the table is malformed or lacks a section.
+    """
+    payload_bytes = int(header.payload_bytes)
+    if header.n_sections > MAX_SECTIONS:
+        raise ProtocolError(f"response has {header.n_sections} sections (max {MAX_SECTIONS})")
+    arrays: dict[Field, _Placed] = {}
+    for i in range(header.n_sections):
+        entry = header.sections[i]
+        try:
+            field = Field(entry.field)
+            dtype = DType(entry.dtype)
+        except ValueError as err:
+            raise ProtocolError(f"response section {i}: {err}") from err
+        if field in arrays:
+            raise ProtocolError(f"response section {field.wire_name} appears twice")
+        if entry.ndim > MAX_NDIM:
+            raise ProtocolError(f"response section {field.wire_name} has ndim {entry.ndim}")
+        shape = tuple(int(entry.shape[k]) for k in range(entry.ndim))
+        count = math.prod(shape)
+        nbytes = count * dtype.itemsize
+        offset = int(entry.offset)
+        if nbytes != entry.nbytes or offset + nbytes > payload_bytes or offset % dtype.itemsize:
+            raise ProtocolError(
+                f"response section {field.wire_name}: offset {offset}, {entry.nbytes} bytes, "
+                f"shape {shape} do not fit a {payload_bytes}-byte payload"
+            )
+        arrays[field] = _Placed(dtype.numpy.newbyteorder("="), offset, count, shape)
+
+    def vector(field: Field, dtype: DType) -> int:
+        placed = arrays.get(field)
+        if placed is None:
+            raise ProtocolError(f"response lacks section {field.wire_name}")
+        if placed.dtype != dtype.numpy or len(placed.shape) != 1:
+            raise ProtocolError(
+                f"response section {field.wire_name} is not a 1-D {dtype.wire_name}"
+            )
+        return placed.count
+
+    def scalar(field: Field, dtype: DType, *, required: bool = False) -> None:
+        placed = arrays.get(field)
+        if placed is None:
+            if required:
+                raise ProtocolError(f"a sampled response lacks section {field.wire_name}")
+            return
+        if placed.dtype != dtype.numpy or placed.shape != ():
+            raise ProtocolError(
+                f"response section {field.wire_name} is not a 0-d {dtype.wire_name}"
+            )
+
+    n_ranked = vector(Field.RANKING_TASK, DType.U32)
+    n_scores = vector(Field.RANKING_SCORE, DType.F64)
+    vector(Field.PICKS, DType.U32)
+    if n_ranked != n_scores:
+        raise ProtocolError(f"ranking has {n_ranked} tasks but {n_scores} scores")
+    scalar(Field.KERNEL_RESIDUAL, DType.F64)
+    scalar(Field.FEATURE_RANK, DType.U32)
+    lengths = {
+        vector(Field.DIAG_MEAN_VARIANCE, DType.F64),
+        vector(Field.DIAG_EFFECTIVE_SAMPLE_SIZE, DType.F64),
+        vector(Field.DIAG_TARGET_COUNT, DType.U32),
+    }
+    if len(lengths) != 1:
+        raise ProtocolError("diagnostic sections differ in length")
+    try:
+        mode = Mode(header.mode)
+    except ValueError as err:
+        raise ProtocolError(f"unknown compute mode {header.mode} in the response") from err
+    if mode is Mode.SAMPLED:
+        n_stderr = vector(Field.SCORE_STDERR, DType.F64)
+        if n_stderr != n_scores:
+            raise ProtocolError(f"{n_stderr} standard errors for {n_scores} scores")
+        for field in (Field.SAMPLED_TARGETS, Field.TOTAL_TARGETS, Field.TOP_PICK_CONFIDENCE):
+            scalar(field, DType.F64, required=True)
+    return ResponsePlan(payload_bytes, mode, arrays)
+
+
 def decode_response(
     header: ResponseHeader,
     payload_address: int,
@@ -648,111 +847,24 @@ def decode_response(
         If the selector refused the request.
     """
     _check_envelope(header, request_id)
-    payload_bytes = int(header.payload_bytes)
+    check_payload_bytes(int(header.payload_bytes), available_bytes)
+    plan = response_plan(header)
+    return plan.read(
+        bytearray(ctypes.string_at(payload_address, plan.payload_bytes)),
+        decode_seconds=header.decode_seconds,
+        compute_seconds=header.compute_seconds,
+        encode_seconds=header.encode_seconds,
+        request_id=request_id,
+        round_trip=round_trip,
+    )
+
+
+def check_payload_bytes(payload_bytes: int, available_bytes: int | None) -> None:
+    """Refuse a response header that claims more payload than iceoryx2 delivered."""
     if available_bytes is not None and payload_bytes > available_bytes:
         raise ProtocolError(
             f"response claims {payload_bytes} payload bytes but carries {available_bytes}"
         )
-    if header.n_sections > MAX_SECTIONS:
-        raise ProtocolError(f"response has {header.n_sections} sections (max {MAX_SECTIONS})")
-
-    arrays: dict[Field, np.ndarray] = {}
-    for i in range(header.n_sections):
-        entry = header.sections[i]
-        try:
-            field = Field(entry.field)
-            dtype = DType(entry.dtype)
-        except ValueError as err:
-            raise ProtocolError(f"response section {i}: {err}") from err
-        if field in arrays:
-            raise ProtocolError(f"response section {field.wire_name} appears twice")
-        if entry.ndim > MAX_NDIM:
-            raise ProtocolError(f"response section {field.wire_name} has ndim {entry.ndim}")
-        shape = tuple(int(entry.shape[k]) for k in range(entry.ndim))
-        nbytes = math.prod(shape) * dtype.itemsize
-        offset = int(entry.offset)
-        if nbytes != entry.nbytes or offset + nbytes > payload_bytes or offset % dtype.itemsize:
-            raise ProtocolError(
-                f"response section {field.wire_name}: offset {offset}, {entry.nbytes} bytes, "
-                f"shape {shape} do not fit a {payload_bytes}-byte payload"
-            )
-        raw = byte_view(payload_address + offset, nbytes)
-        arrays[field] = raw.view(dtype.numpy).reshape(shape).copy()
-
-    def take(field: Field, dtype: DType) -> np.ndarray:
-        array = arrays.get(field)
-        if array is None:
-            raise ProtocolError(f"response lacks section {field.wire_name}")
-        if array.dtype != dtype.numpy or array.ndim != 1:
-            raise ProtocolError(
-                f"response section {field.wire_name} is not a 1-D {dtype.wire_name}"
-            )
-        return array.astype(dtype.numpy.newbyteorder("="), copy=False)
-
-    tasks = take(Field.RANKING_TASK, DType.U32)
-    scores = take(Field.RANKING_SCORE, DType.F64)
-    picks = take(Field.PICKS, DType.U32)
-    if tasks.shape != scores.shape:
-        raise ProtocolError(f"ranking has {tasks.size} tasks but {scores.size} scores")
-
-    def scalar(field: Field, dtype: DType) -> float | int | None:
-        array = arrays.get(field)
-        if array is None:
-            return None
-        if array.dtype != dtype.numpy or array.ndim != 0:
-            raise ProtocolError(
-                f"response section {field.wire_name} is not a 0-d {dtype.wire_name}"
-            )
-        return array[()].item()
-
-    residual = scalar(Field.KERNEL_RESIDUAL, DType.F64)
-    rank = scalar(Field.FEATURE_RANK, DType.U32)
-    variance = take(Field.DIAG_MEAN_VARIANCE, DType.F64)
-    ess = take(Field.DIAG_EFFECTIVE_SAMPLE_SIZE, DType.F64)
-    counts = take(Field.DIAG_TARGET_COUNT, DType.U32)
-    if not variance.shape == ess.shape == counts.shape:
-        raise ProtocolError("diagnostic sections differ in length")
-    try:
-        mode = Mode(header.mode)
-    except ValueError as err:
-        raise ProtocolError(f"unknown compute mode {header.mode} in the response") from err
-    sampling = None
-    if mode is Mode.SAMPLED:
-        stderr = take(Field.SCORE_STDERR, DType.F64)
-        if stderr.shape != scores.shape:
-            raise ProtocolError(f"{stderr.size} standard errors for {scores.size} scores")
-
-        def required(field: Field) -> float:
-            value = scalar(field, DType.F64)
-            if value is None:
-                raise ProtocolError(f"a sampled response lacks section {field.wire_name}")
-            return float(value)
-
-        sampling = Sampling(
-            sampled_targets=int(required(Field.SAMPLED_TARGETS)),
-            total_targets=int(required(Field.TOTAL_TARGETS)),
-            score_stderr=stderr,
-            top_pick_confidence=required(Field.TOP_PICK_CONFIDENCE),
-        )
-    return Ranking(
-        tasks=tasks,
-        scores=scores,
-        picks=picks,
-        diagnostics=TaskDiagnostics(
-            mean_posterior_variance=variance, effective_sample_size=ess, n_targets=counts
-        ),
-        mode=mode.wire_name,
-        sampling=sampling,
-        timings={
-            "decode": float(header.decode_seconds),
-            "compute": float(header.compute_seconds),
-            "encode": float(header.encode_seconds),
-            "round_trip": float(round_trip),
-        },
-        request_id=int(request_id),
-        kernel_residual=math.nan if residual is None else float(residual),
-        feature_rank=None if rank is None else int(rank),
-    )
 
 
 @dataclass(frozen=True)
@@ -784,10 +896,7 @@ def decode_session_info(
     """
     _check_envelope(header, request_id)
     payload_bytes = int(header.payload_bytes)
-    if available_bytes is not None and payload_bytes > available_bytes:
-        raise ProtocolError(
-            f"response claims {payload_bytes} payload bytes but carries {available_bytes}"
-        )
+    check_payload_bytes(payload_bytes, available_bytes)
     values: dict[Field, float] = {}
     for i in range(min(int(header.n_sections), MAX_SECTIONS)):
         entry = header.sections[i]

@@ -14,6 +14,8 @@ import iceoryx2 as iox2
 import numpy as np
 
 from . import _encoding as enc
+from . import _plans
+from ._spin import SpinWindow
 from .errors import RequestRejected, SelectorError, SelectorNotRunning, SelectorTimeout
 from .result import Ranking
 from .wire import (
@@ -41,15 +43,18 @@ _SHM_DIR = "/dev/shm"
 SHM_DIR_ENV = "AMF_SELECTOR_SHM_DIR"
 # Requests larger than this are checked against the free space of shared memory first.
 _SHM_CHECK_BYTES = 1 << 20
+#: Environment variable giving the default ``spin_us`` of new clients.
+SPIN_US_ENV = "AMF_SELECTOR_SPIN_US"
+#: Microseconds a client polls for its answer before it blocks, unless told otherwise.
+DEFAULT_SPIN_US = 100.0
+#: Longest accepted ``spin_us`` (as the selector's ``service.spin_us``).
+MAX_SPIN_US = 10_000.0
 
-
-# Answers without a ranking; every other kind answers with one (enc.decode_response).
-_DECODERS: dict[Kind, Any] = {
-    Kind.PING: enc.decode_ack,
-    Kind.SESSION_OPEN: enc.decode_session_info,
-    Kind.SESSION_APPEND: enc.decode_session_info,
-    Kind.SESSION_CLOSE: enc.decode_session_info,
-}
+# Session answers without a ranking; PING answers with an empty success, every other kind
+# with a ranking.
+_SESSION_INFO_KINDS = frozenset({Kind.SESSION_OPEN, Kind.SESSION_APPEND, Kind.SESSION_CLOSE})
+_PING_PARAMS = _plans.params(n_tasks=0)
+_WAIT_SLICE_DURATION = iox2.Duration.from_secs_f64(_WAIT_SLICE)
 
 
 def _error_name(err: BaseException) -> str:
@@ -80,6 +85,14 @@ class Client:
         Directory whose free space is checked before a request larger than 1 MiB is loaned
         (default ``$AMF_SELECTOR_SHM_DIR`` or ``/dev/shm``): writing a loan the filesystem
         cannot back would kill this process with SIGBUS, so the client raises instead.
+    spin_us : float, optional
+        Microseconds to poll for each answer before blocking (default ``$AMF_SELECTOR_SPIN_US``
+        or 100; 0 never polls; at most 10,000). An answer that comes within the window is
+        picked up without a scheduler wake-up. Polling holds the GIL and a core: other threads
+        of this process wait up to that long per request. After a window in which the answer
+        did not come, the next windows are skipped (1, 2, 4, ... up to 64 of them) until one
+        catches its answer again, so slow requests or an oversubscribed machine cost almost no
+        polling.
 
     Raises
     ------
@@ -116,9 +129,13 @@ class Client:
         connect_timeout: float = 5.0,
         max_request_bytes: int = 64 << 20,
         shm_dir: str | os.PathLike[str] | None = None,
+        spin_us: float | None = None,
     ) -> None:
         self.instance = validate_instance_name(instance)
         self.shm_dir = os.fspath(shm_dir) if shm_dir is not None else _default_shm_dir()
+        #: Microseconds the client polls for each answer before it blocks.
+        self.spin_us = _check_spin_us(_default_spin_us() if spin_us is None else spin_us)
+        self._spin = SpinWindow(self.spin_us * 1e-6)
         self.timeout = float(timeout)
         self.connect_timeout = float(connect_timeout)
         if max_request_bytes < PAYLOAD_WORD_BYTES:
@@ -127,11 +144,18 @@ class Client:
         self._names = service_names(instance)
         self._lock = threading.RLock()
         self._counter = 0
+        # Request ids are the process id, then a counter (a client does not survive a fork).
+        self._id_prefix = (os.getpid() & 0xFFFF_FFFF) << 32
         self._closed = False
         self._loans: set[RequestLoan] = set()
         self._stale = False
         #: How often the client reconnected after the selector went away.
         self.reconnects = 0
+        # What repeats between requests (see _plans): plans, views of loans, answer structures.
+        self._plans = _plans.RequestPlans()
+        self._ping_plans: dict[int, _plans.RequestPlan] = {}
+        self._memory = _plans.MemoryViews()
+        self._reader = _plans.ResponseReader(self._memory)
 
         iox2.set_log_level_from_env_or(iox2.LogLevel.Error)
         _secure_state_dirs(_iceoryx_root())
@@ -159,6 +183,8 @@ class Client:
         self._response_ready = response_ready
         self._notifier = request_ready.notifier_builder().create()
         self._listener = response_ready.listener_builder().create()
+        # New ports lend new chunks.
+        self._memory.clear()
 
     def _ensure_connected(self) -> None:
         """Before a request: notice a selector that went away, reconnect after one did."""
@@ -270,45 +296,39 @@ class Client:
 
     def _next_request_id(self) -> int:
         self._counter = (self._counter + 1) & 0xFFFF_FFFF
-        return ((os.getpid() & 0xFFFF_FFFF) << 32) | self._counter
+        return self._id_prefix | self._counter
 
     # ------------------------------------------------------------------------------------------
     # Requests
 
-    def _loan(self, layout: enc.Layout) -> Any:
+    def _loan(self, plan: _plans.PayloadPlan) -> tuple[Any, int]:
+        """Loan shared memory for a payload planned as ``plan``; return it and its address.
+
+        The padding of the payload is zeroed; the sections are left to the caller.
+        """
         self._ensure_connected()
-        payload_bytes = layout.payload_bytes
+        payload_bytes = plan.layout.payload_bytes
         if payload_bytes > _SHM_CHECK_BYTES:
             _check_shm_space(payload_bytes, self.shm_dir)
         try:
-            return self._client.loan_slice_uninit(layout.n_words)
+            uninit = self._client.loan_slice_uninit(plan.n_words)
         except iox2.LoanError as err:
             raise SelectorError(
                 f"cannot loan {payload_bytes} bytes of shared memory ({_error_name(err)}); check "
                 f"free space in {self.shm_dir} or lower the request size"
             ) from err
+        try:
+            address = uninit.payload_ptr
+            plan.zero_padding(self._memory.at(address, plan.loan_bytes))
+        except BaseException:
+            uninit.delete()
+            raise
+        return uninit, address
 
-    def _send(
-        self,
-        uninit: Any,
-        layout: enc.Layout,
-        params: enc.RankParams,
-        kind: Kind = Kind.RANK,
-        *,
-        session_id: int = 0,
-        kappa: float = 0.0,
-    ) -> Any:
+    def _send(self, uninit: Any, plan: _plans.RequestPlan, kind: Kind) -> Any:
         """Write the header, send, wake the selector and wait for the matching answer."""
         request_id = self._next_request_id()
-        enc.write_header(
-            uninit.user_header().contents,
-            layout,
-            params,
-            request_id,
-            kind,
-            session_id=session_id,
-            kappa=kappa,
-        )
+        plan.write_header(self._memory.request_header(uninit.user_header_ptr), request_id)
         request = uninit.assume_init()
         start = time.perf_counter()
         try:
@@ -320,57 +340,84 @@ class Client:
             ) from err
         try:
             self._notifier.notify()
-            deadline = time.monotonic() + self.timeout
-            last_check = time.monotonic()
-            while True:
-                response = pending.receive()
-                if response is not None:
-                    break
-                if not pending.is_connected:
-                    # The selector dropped the request (it stopped); a last answer may be queued.
-                    response = pending.receive()
-                    if response is not None:
-                        break
-                    self._stale = True
-                    raise SelectorNotRunning(
-                        self.instance,
-                        time.perf_counter() - start,
-                        f"the selector went away while request id {request_id:#x} was pending; "
-                        "the next call reconnects once a selector serves the instance again",
-                    )
-                remaining = deadline - time.monotonic()
-                if remaining <= 0:
-                    raise SelectorTimeout(request_id, self.timeout)
-                if time.monotonic() - last_check >= _LIVENESS_CHECK:
-                    # A killed selector cannot disconnect: remove its stale port so that
-                    # is_connected says so (a no-op while every node of the service lives).
-                    last_check = time.monotonic()
-                    if self._service.try_cleanup_dead_nodes().cleanups > 0:
-                        continue
-                try:
-                    self._listener.timed_wait(
-                        iox2.Duration.from_secs_f64(min(remaining, _WAIT_SLICE))
-                    )
-                except iox2.ListenerWaitError:
-                    # Interrupted by a signal: Python runs its handlers (KeyboardInterrupt)
-                    # at the next bytecode; otherwise keep waiting.
-                    continue
+            response = self._wait(pending, request_id, start)
             round_trip = time.perf_counter() - start
             try:
-                header = response.user_header().contents
-                available = int(response.header.number_of_elements) * PAYLOAD_WORD_BYTES
-                decode = _DECODERS.get(kind, enc.decode_response)
-                return decode(
-                    header,
-                    response.payload_ptr,
-                    available,
-                    request_id=request_id,
-                    round_trip=round_trip,
-                )
+                return self._decode(kind, response, request_id, round_trip)
             finally:
                 response.delete()
         finally:
             pending.delete()
+
+    def _wait(self, pending: Any, request_id: int, start: float) -> Any:
+        """Poll for the answer for ``spin_us`` (see _spin), then block until it comes (or fail)."""
+        response = self._spin.poll(pending.receive)
+        if response is not None:
+            return response
+        deadline = time.monotonic() + self.timeout
+        last_check = time.monotonic()
+        while True:
+            response = pending.receive()
+            if response is not None:
+                return response
+            if not pending.is_connected:
+                # The selector dropped the request (it stopped); a last answer may be queued.
+                response = pending.receive()
+                if response is not None:
+                    return response
+                self._stale = True
+                raise SelectorNotRunning(
+                    self.instance,
+                    time.perf_counter() - start,
+                    f"the selector went away while request id {request_id:#x} was pending; "
+                    "the next call reconnects once a selector serves the instance again",
+                )
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                raise SelectorTimeout(request_id, self.timeout)
+            if time.monotonic() - last_check >= _LIVENESS_CHECK:
+                # A killed selector cannot disconnect: remove its stale port so that
+                # is_connected says so (a no-op while every node of the service lives).
+                last_check = time.monotonic()
+                if self._service.try_cleanup_dead_nodes().cleanups > 0:
+                    continue
+            try:
+                self._listener.timed_wait(
+                    _WAIT_SLICE_DURATION
+                    if remaining >= _WAIT_SLICE
+                    else iox2.Duration.from_secs_f64(remaining)
+                )
+            except iox2.ListenerWaitError:
+                # Interrupted by a signal: Python runs its handlers (KeyboardInterrupt)
+                # at the next bytecode; otherwise keep waiting.
+                continue
+
+    def _decode(self, kind: Kind, response: Any, request_id: int, round_trip: float) -> Any:
+        """Decode the answer to a request of ``kind`` (the response is still held)."""
+        header_address = response.user_header_ptr
+        if kind is Kind.PING:
+            return self._reader.ack(header_address, request_id=request_id, round_trip=round_trip)
+        available = int(response.header.number_of_elements) * PAYLOAD_WORD_BYTES
+        decode = self._reader.session_info if kind in _SESSION_INFO_KINDS else self._reader.ranking
+        return decode(
+            header_address,
+            response.payload_ptr,
+            available,
+            request_id=request_id,
+            round_trip=round_trip,
+        )
+
+    def _ping_plan(self, payload_bytes: int) -> _plans.RequestPlan:
+        # Exact ints only: a bool or float equal to a cached size must still be refused.
+        plan = self._ping_plans.get(payload_bytes) if type(payload_bytes) is int else None
+        if plan is None:
+            size = enc.check_int("payload_bytes", payload_bytes, 0, 1 << 62)
+            shapes = (("targets", (-(-size // 4), 1)),) if size else ()
+            plan = self._plans.request(Kind.PING, shapes, _PING_PARAMS)
+            if len(self._ping_plans) >= _plans.CACHE_CAPACITY:
+                self._ping_plans.clear()
+            self._ping_plans[size] = plan
+        return plan
 
     def ping(self, payload_bytes: int = 0, *, fill_from: np.ndarray | None = None) -> float:
         """Send a health-check request and return its round trip in seconds.
@@ -393,28 +440,25 @@ class Client:
         float
             Seconds from the loan of shared memory to receipt of the answer.
         """
-        payload_bytes = enc.check_int("payload_bytes", payload_bytes, 0, 1 << 62)
-        shapes = {"targets": (-(-payload_bytes // 4), 1)} if payload_bytes else {}
-        layout = enc.plan_layout(shapes)
-        params = enc.make_params(n_tasks=0)
+        plan = self._ping_plan(payload_bytes)
         with self._lock:
             self._check_open()
             start = time.perf_counter()
-            uninit = self._loan(layout)
-            try:
-                views = enc.section_views(uninit.payload_ptr, layout)
-                if fill_from is not None and payload_bytes:
+            uninit, address = self._loan(plan.payload)
+            if fill_from is not None and payload_bytes:
+                try:
                     source = np.ascontiguousarray(fill_from).reshape(-1).view(np.uint8)
                     if source.size < payload_bytes:
                         raise ValueError(
                             f"fill_from: need at least {payload_bytes} bytes, got {source.size}"
                         )
-                    target = views["targets"].reshape(-1).view(np.uint8)[:payload_bytes]
+                    payload = self._memory.at(address, plan.payload.loan_bytes)
+                    target = np.frombuffer(payload, np.uint8, payload_bytes)
                     np.copyto(target, source[:payload_bytes])
-            except BaseException:
-                uninit.delete()
-                raise
-            self._send(uninit, layout, params, Kind.PING)
+                except BaseException:
+                    uninit.delete()
+                    raise
+            self._send(uninit, plan, Kind.PING)
             return time.perf_counter() - start
 
     def rank(
@@ -512,7 +556,7 @@ class Client:
                 "task_counts": task_counts,
             }
         )
-        params = enc.make_params(
+        params = _plans.params(
             objective=objective,
             noise_var=noise_var,
             prior_var=prior_var,
@@ -533,17 +577,17 @@ class Client:
         kappa: float = 0.0,
     ) -> Any:
         """Lay out checked arrays, copy them into a loan, send and decode the answer."""
-        layout = enc.plan_layout({name: array.shape for name, array in arrays.items()}, kind)
+        shapes = tuple([(name, array.shape) for name, array in arrays.items()])
+        plan = self._plans.request(kind, shapes, params, session_id=session_id, kappa=kappa)
         with self._lock:
             self._check_open()
-            uninit = self._loan(layout)
+            uninit, address = self._loan(plan.payload)
             try:
-                views = enc.section_views(uninit.payload_ptr, layout)
-                enc.copy_arrays(views, arrays)
+                enc.copy_arrays(self._memory.sections(address, plan.payload), arrays)
             except BaseException:
                 uninit.delete()
                 raise
-            return self._send(uninit, layout, params, kind, session_id=session_id, kappa=kappa)
+            return self._send(uninit, plan, kind)
 
     def open_session(
         self,
@@ -622,7 +666,7 @@ class Client:
                 "or kappa, not both (or normalize=False for kappa = 1)"
             )
         arrays = enc.prepare_arrays({"conditioning": rows, "targets": targets}, Kind.SESSION_OPEN)
-        params = enc.make_params(
+        params = _plans.params(
             noise_var=noise_var, prior_var=prior_var, normalize=normalize, n_tasks=0
         )
         info = self._request(
@@ -720,7 +764,7 @@ class Client:
                 "task_counts": task_counts,
             }
         )
-        params = enc.make_params(
+        params = _plans.params(
             objective=objective,
             noise_var=noise_var,
             prior_var=prior_var,
@@ -822,7 +866,7 @@ class Client:
                 "task_counts": task_counts,
             }
         )
-        params = enc.make_params(
+        params = _plans.params(
             objective=objective,
             noise_var=noise_var,
             prior_var=prior_var,
@@ -891,38 +935,36 @@ class Client:
         ...     req.block_task[:] = block_task
         ...     ranking = req.send(objective="amf", batch_size=4)
         """
-        sizes = {
-            "n_targets": n_targets,
-            "n_candidates": n_candidates,
-            "dim": dim,
-            "n_blocks": n_blocks,
-            "n_tasks": n_tasks,
-            "n_conditioning": n_conditioning,
-        }
-        for name, value in sizes.items():
+        for name, value in (
+            ("n_targets", n_targets),
+            ("n_candidates", n_candidates),
+            ("dim", dim),
+            ("n_blocks", n_blocks),
+            ("n_tasks", n_tasks),
+            ("n_conditioning", n_conditioning),
+        ):
             enc.check_int(name, value, 0, enc.U32_LIMIT)
         n, r, d, k, t = n_targets, n_candidates, dim, n_blocks, n_tasks
-        shapes: dict[str, tuple[int, ...]] = {
-            "targets": (n, d),
-            "candidates": (r, d),
-            "candidate_block": (r,),
-            "block_task": (k,),
-        }
+        shapes: list[tuple[str, tuple[int, ...]]] = []
         if n_conditioning:
-            shapes["conditioning"] = (n_conditioning, d)
+            shapes.append(("conditioning", (n_conditioning, d)))
+        shapes.append(("targets", (n, d)))
         if target_weights:
-            shapes["target_weights"] = (n,)
+            shapes.append(("target_weights", (n,)))
         if target_tasks:
-            shapes["target_tasks"] = (n,)
+            shapes.append(("target_tasks", (n,)))
+        shapes += [("candidates", (r, d)), ("candidate_block", (r,)), ("block_task", (k,))]
         if block_weight:
-            shapes["block_weight"] = (k,)
+            shapes.append(("block_weight", (k,)))
         if task_counts:
-            shapes["task_counts"] = (t,)
-        layout = enc.plan_layout(shapes)
+            shapes.append(("task_counts", (t,)))
+        key = tuple(shapes)
+        plan = self._plans.payload(Kind.RANK, key)
         with self._lock:
             self._check_open()
-            uninit = self._loan(layout)
-            loan = RequestLoan(self, uninit, layout, n_tasks=n_tasks, dim=dim)
+            uninit, address = self._loan(plan)
+            payload = self._memory.at(address, plan.loan_bytes)
+            loan = RequestLoan(self, uninit, payload, plan, key, n_tasks=n_tasks, dim=dim)
             self._loans.add(loan)
             return loan
 
@@ -943,16 +985,25 @@ class RequestLoan:
     """
 
     def __init__(
-        self, client: Client, uninit: Any, layout: enc.Layout, *, n_tasks: int, dim: int
+        self,
+        client: Client,
+        uninit: Any,
+        payload: memoryview,
+        plan: _plans.PayloadPlan,
+        shapes: _plans.Shapes,
+        *,
+        n_tasks: int,
+        dim: int,
     ) -> None:
         self._client = client
         self._uninit: Any = uninit
-        self._layout = layout
+        self._layout = plan.layout
+        self._shapes = shapes
         self._n_tasks = n_tasks
         self._dim = dim
         self._released = False
         try:
-            self._views = enc.section_views(uninit.payload_ptr, layout)
+            self._views = plan.views(payload)
         except BaseException:
             uninit.delete()
             raise
@@ -1056,7 +1107,7 @@ class RequestLoan:
         """
         if self._released:
             raise RuntimeError("cannot send: the loan was released (a loan is sent once)")
-        params = enc.make_params(
+        params = _plans.params(
             objective=objective,
             noise_var=noise_var,
             prior_var=prior_var,
@@ -1066,10 +1117,11 @@ class RequestLoan:
             n_tasks=self._n_tasks if n_tasks is None else n_tasks,
         )
         client = self._client
+        plan = client._plans.request(Kind.RANK, self._shapes, params)
         with client._lock:
             client._check_open()
             uninit = self._finish()
-            ranking: Ranking = client._send(uninit, self._layout, params)
+            ranking: Ranking = client._send(uninit, plan, Kind.RANK)
             return ranking
 
     def release(self) -> None:
@@ -1151,7 +1203,7 @@ class Session:
         """
         self._check()
         arrays = enc.prepare_arrays({"conditioning": rows}, Kind.SESSION_APPEND)
-        params = enc.make_params(n_tasks=0)
+        params = _plans.params(n_tasks=0)
         info = self._client._request(
             arrays, params, Kind.SESSION_APPEND, session_id=self.session_id
         )
@@ -1199,7 +1251,7 @@ class Session:
             },
             Kind.SESSION_RANK,
         )
-        params = enc.make_params(
+        params = _plans.params(
             objective=objective,
             batch_size=batch_size,
             seed=seed,
@@ -1223,7 +1275,7 @@ class Session:
             return
         try:
             self._client._request(
-                {}, enc.make_params(n_tasks=0), Kind.SESSION_CLOSE, session_id=self.session_id
+                {}, _plans.params(n_tasks=0), Kind.SESSION_CLOSE, session_id=self.session_id
             )
         except RequestRejected as err:
             if err.code != "unknown_session":
@@ -1253,6 +1305,26 @@ class Session:
 
 def _default_shm_dir() -> str:
     return os.environ.get(SHM_DIR_ENV) or _SHM_DIR
+
+
+def _default_spin_us() -> float:
+    text = os.environ.get(SPIN_US_ENV)
+    if not text:
+        return DEFAULT_SPIN_US
+    try:
+        return float(text)
+    except ValueError:
+        raise ValueError(f"${SPIN_US_ENV} must be a number of microseconds; got {text!r}") from None
+
+
+def _check_spin_us(spin_us: Any) -> float:
+    """Return ``spin_us`` as a float in ``[0, MAX_SPIN_US]``."""
+    if isinstance(spin_us, bool) or not isinstance(spin_us, int | float | np.integer | np.floating):
+        raise TypeError(f"spin_us must be a number of microseconds; got {type(spin_us).__name__}")
+    value = float(spin_us)
+    if not 0.0 <= value <= MAX_SPIN_US:
+        raise ValueError(f"spin_us must be in [0, {MAX_SPIN_US:g}] microseconds; got {value}")
+    return value
 
 
 def _check_shm_space(nbytes: int, shm_dir: str = _SHM_DIR) -> None:

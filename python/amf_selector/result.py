@@ -4,13 +4,15 @@ from __future__ import annotations
 
 import json
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from os import PathLike
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 
 __all__ = ["Ranking", "Sampling", "TaskDiagnostics", "load_ranking"]
+
+_T = TypeVar("_T")
 
 
 @dataclass(frozen=True, eq=False)
@@ -289,6 +291,31 @@ class Ranking:
             feature_rank=None if data.get("feature_rank") is None else int(data["feature_rank"]),
             sampling=None if data.get("sampling") is None else Sampling.from_dict(data["sampling"]),
         )
+
+
+_FIELD_NAMES: dict[type, frozenset[str]] = {
+    cls: frozenset(f.name for f in fields(cls)) for cls in (TaskDiagnostics, Sampling, Ranking)
+}
+
+
+def built(cls: type[_T], **values: Any) -> _T:
+    """Return ``cls(**values)`` for one of these frozen dataclasses, given every field.
+
+    A frozen dataclass's ``__init__`` sets each field through ``object.__setattr__``, which
+    makes a ranking cost several microseconds to build; a decoder on the client's fast path
+    fills the instance's ``__dict__`` at once instead. The result is the same object
+    ``cls(**values)`` gives (these classes have no ``__post_init__``).
+
+    Raises
+    ------
+    TypeError
+        If ``values`` are not exactly the fields of ``cls``.
+    """
+    if len(values) != len(_FIELD_NAMES[cls]) or not _FIELD_NAMES[cls].issuperset(values):
+        raise TypeError(f"{cls.__name__} takes {sorted(_FIELD_NAMES[cls])}; got {sorted(values)}")
+    instance = object.__new__(cls)
+    instance.__dict__.update(values)
+    return instance
 
 
 def _json_float(value: Any) -> float | None:
