@@ -5,7 +5,9 @@
 //! `/proc/PID/status` during the run and must stay flat (last quarter against first quarter).
 //!
 //! Figures are printed and written to `benches/results/reliability.json` (section `load`).
-//! `AMF_LOAD_REQUESTS` overrides the requests per client (default 2,500).
+//! `AMF_LOAD_REQUESTS` overrides the requests per client (default 2,500); `AMF_LOAD_CONFIG`, a
+//! selector configuration text, replaces the defaults (e.g. `[service] spin_us = 0` to compare
+//! with a selector that never polls).
 
 mod support;
 
@@ -164,7 +166,8 @@ fn four_clients_of_mixed_sizes_every_request_answered_exactly_once_memory_flat()
         .and_then(|v| v.parse().ok())
         .unwrap_or(2500);
     let instance = unique("load");
-    let mut selector = Selector::start(&instance, None, &[]);
+    let config = std::env::var("AMF_LOAD_CONFIG").ok();
+    let mut selector = Selector::start(&instance, config.as_deref(), &[]);
     let pid = selector.pid();
     let started = Instant::now();
     let clients: Vec<Proc> = (0..CLIENTS)
@@ -283,6 +286,7 @@ fn four_clients_of_mixed_sizes_every_request_answered_exactly_once_memory_flat()
         "requests_per_client": count,
         "requests": total,
         "cores": std::thread::available_parallelism().map(|n| n.get()).unwrap_or(0),
+        "selector_config": config.unwrap_or_default(),
         "wall_s": wall.as_secs_f64(),
         "throughput_per_s": total as f64 / wall.as_secs_f64(),
         "lost": 0,
