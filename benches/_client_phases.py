@@ -33,49 +33,75 @@ PYTHON_PHASES = frozenset({"prepare", "plan", "padding", "copy", "header", "deco
 WARMUP = 200
 
 
-def _medians_us(samples: dict[str, list[int]]) -> dict[str, float]:
-    return {name: statistics.median(ns) / 1e3 for name, ns in samples.items()}
+class _Laps:
+    """Times the consecutive steps of a round trip: ``lap(name)`` ends the step ``name``."""
+
+    def __init__(self) -> None:
+        self.samples: dict[str, list[int]] = {}
+        self._round: list[tuple[str, int]] = []
+        self._last = 0
+
+    def start(self) -> None:
+        self._round.clear()
+        self._last = time.perf_counter_ns()
+
+    def lap(self, name: str) -> None:
+        now = time.perf_counter_ns()
+        self._round.append((name, now - self._last))
+        self._last = now
+
+    def end(self, keep: bool) -> None:
+        """Keep this round's laps (or drop them: warm-up)."""
+        if keep:
+            for name, ns in self._round:
+                self.samples.setdefault(name, []).append(ns)
+
+    def summary(self) -> dict[str, Any]:
+        """Per-phase medians (µs), their Python total and the total of all phases."""
+        phases = {name: statistics.median(ns) / 1e3 for name, ns in self.samples.items()}
+        python = sum(us for name, us in phases.items() if name in PYTHON_PHASES)
+        return {"phases_us": phases, "python_us": python, "total_us": sum(phases.values())}
 
 
-def summary(phases: dict[str, float]) -> dict[str, Any]:
-    """Add the Python total and the total of all phases to per-phase medians (µs)."""
-    python = sum(us for name, us in phases.items() if name in PYTHON_PHASES)
-    return {"phases_us": phases, "python_us": python, "total_us": sum(phases.values())}
+def _send_and_decode(
+    client: amf_selector.Client,
+    laps: _Laps,
+    uninit: Any,
+    plan: _plans.RequestPlan,
+    kind: Kind,
+) -> None:
+    """Take the steps of ``Client._send``, timing each."""
+    request_id = client._next_request_id()
+    plan.write_header(client._memory.request_header(uninit.user_header_ptr), request_id)
+    laps.lap("header")
+    pending = uninit.assume_init().send()
+    client._notifier.notify()
+    laps.lap("send")
+    response = client._wait(pending, request_id, time.perf_counter())
+    laps.lap("wait")
+    client._decode(kind, response, request_id, 0.0)
+    laps.lap("decode")
+    response.delete()
+    pending.delete()
+    laps.lap("release")
 
 
 def ping_phases(client: amf_selector.Client, reps: int) -> dict[str, Any]:
     """Median µs of each phase of ``client.ping()`` (no payload)."""
-    clock = time.perf_counter_ns
-    names = ("plan", "connected", "loan", "padding", "header", "send", "wait", "decode", "release")
-    samples: dict[str, list[int]] = {name: [] for name in names}
+    laps = _Laps()
     for i in range(WARMUP + reps):
-        t0 = clock()
+        laps.start()
         plan = client._ping_plan(0)
-        t1 = clock()
+        laps.lap("plan")
         client._ensure_connected()
-        t2 = clock()
+        laps.lap("connected")
         uninit = client._client.loan_slice_uninit(plan.payload.n_words)
-        t3 = clock()
+        laps.lap("loan")
         plan.payload.zero_padding(client._memory.at(uninit.payload_ptr, plan.payload.loan_bytes))
-        t4 = clock()
-        request_id = client._next_request_id()
-        plan.write_header(client._memory.request_header(uninit.user_header_ptr), request_id)
-        t5 = clock()
-        pending = uninit.assume_init().send()
-        client._notifier.notify()
-        t6 = clock()
-        response = client._wait(pending, request_id, time.perf_counter())
-        t7 = clock()
-        client._decode(Kind.PING, response, request_id, 0.0)
-        t8 = clock()
-        response.delete()
-        pending.delete()
-        t9 = clock()
-        if i >= WARMUP:
-            stamps = (t0, t1, t2, t3, t4, t5, t6, t7, t8, t9)
-            for name, a, b in zip(names, stamps, stamps[1:], strict=False):
-                samples[name].append(b - a)
-    return summary(_medians_us(samples))
+        laps.lap("padding")
+        _send_and_decode(client, laps, uninit, plan, Kind.PING)
+        laps.end(keep=i >= WARMUP)
+    return laps.summary()
 
 
 def small_request(
@@ -94,22 +120,9 @@ def small_request(
 
 def rank_phases(client: amf_selector.Client, reps: int, request: dict[str, Any]) -> dict[str, Any]:
     """Median µs of each phase of ``client.rank(**request)`` (objective ``amf``, B = 1)."""
-    clock = time.perf_counter_ns
-    names = (
-        "prepare",
-        "plan",
-        "connected",
-        "loan",
-        "copy",
-        "header",
-        "send",
-        "wait",
-        "decode",
-        "release",
-    )
-    samples: dict[str, list[int]] = {name: [] for name in names}
+    laps = _Laps()
     for i in range(WARMUP + reps):
-        t0 = clock()
+        laps.start()
         arrays = enc.prepare_arrays(request)
         params = _plans.params(
             objective="amf",
@@ -120,36 +133,21 @@ def rank_phases(client: amf_selector.Client, reps: int, request: dict[str, Any])
             seed=0,
             n_tasks=enc.default_n_tasks(arrays),
         )
-        t1 = clock()
+        laps.lap("prepare")
         shapes = tuple([(name, array.shape) for name, array in arrays.items()])
         plan = client._plans.request(Kind.RANK, shapes, params)
-        t2 = clock()
+        laps.lap("plan")
         client._ensure_connected()
-        t3 = clock()
+        laps.lap("connected")
         uninit = client._client.loan_slice_uninit(plan.payload.n_words)
-        t4 = clock()
+        laps.lap("loan")
         address = uninit.payload_ptr
         plan.payload.zero_padding(client._memory.at(address, plan.payload.loan_bytes))
         enc.copy_arrays(client._memory.sections(address, plan.payload), arrays)
-        t5 = clock()
-        request_id = client._next_request_id()
-        plan.write_header(client._memory.request_header(uninit.user_header_ptr), request_id)
-        t6 = clock()
-        pending = uninit.assume_init().send()
-        client._notifier.notify()
-        t7 = clock()
-        response = client._wait(pending, request_id, time.perf_counter())
-        t8 = clock()
-        client._decode(Kind.RANK, response, request_id, 0.0)
-        t9 = clock()
-        response.delete()
-        pending.delete()
-        t10 = clock()
-        if i >= WARMUP:
-            stamps = (t0, t1, t2, t3, t4, t5, t6, t7, t8, t9, t10)
-            for name, a, b in zip(names, stamps, stamps[1:], strict=False):
-                samples[name].append(b - a)
-    return summary(_medians_us(samples))
+        laps.lap("copy")
+        _send_and_decode(client, laps, uninit, plan, Kind.RANK)
+        laps.end(keep=i >= WARMUP)
+    return laps.summary()
 
 
 def _bare_ping(client: amf_selector.Client, header: bytes, spin: _spin.SpinWindow) -> float:

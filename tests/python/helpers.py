@@ -1,13 +1,14 @@
-"""Shared helpers of the pytest suite: random requests and agreement checks."""
+"""Shared helpers of the pytest suite: random requests, agreement checks, hand-made answers."""
 
 from __future__ import annotations
 
+import ctypes
 import math
 from typing import Any
 
 import numpy as np
 
-from amf_selector import Ranking
+from amf_selector import Ranking, wire
 from reference import GP_OBJECTIVES, OBJECTIVES, ReferenceResult, reference_rank
 
 #: Relative tolerance of scores and variances against the float64 reference (f32 inputs).
@@ -146,3 +147,44 @@ def assert_agrees(got: Ranking, ref: ReferenceResult, *, where: str = "") -> Non
     assert np.all(np.isnan(diag.effective_sample_size)), (
         f"{tag}generic requests have no effective sample size; got {diag.effective_sample_size}"
     )
+
+
+def response_header(request_id: int = 1, **fields: Any) -> wire.ResponseHeader:
+    """Return a success header answering ``request_id``, with ``fields`` set on top."""
+    header = wire.ResponseHeader()
+    header.magic = wire.RESPONSE_MAGIC
+    header.protocol_version = wire.PROTOCOL_VERSION
+    header.request_id = request_id
+    for key, value in fields.items():
+        setattr(header, key, value)
+    return header
+
+
+_WIRE_DTYPES = {"u4": wire.DType.U32, "f8": wire.DType.F64, "f4": wire.DType.F32}
+
+
+def with_sections(header: wire.ResponseHeader, arrays: dict[wire.Field, np.ndarray]) -> Any:
+    """Lay ``arrays`` out like the selector (0-d arrays are scalars); return the payload buffer.
+
+    Fills the header's section table, ``n_sections`` and ``payload_bytes``.
+    """
+    placed, end = [], 0
+    for field, array in arrays.items():
+        offset = wire.align_up(end) if placed else 0
+        placed.append((field, array, offset))
+        end = offset + array.nbytes
+    buffer = (ctypes.c_uint64 * max(1, -(-end // 8)))()
+    raw = np.frombuffer(buffer, dtype=np.uint8)
+    for i, (field, array, offset) in enumerate(placed):
+        entry = header.sections[i]
+        entry.field = field
+        entry.dtype = _WIRE_DTYPES[array.dtype.str[1:]]
+        entry.ndim = array.ndim
+        for k, extent in enumerate(array.shape):
+            entry.shape[k] = extent
+        entry.offset = offset
+        entry.nbytes = array.nbytes
+        raw[offset : offset + array.nbytes] = np.ascontiguousarray(array).reshape(-1).view(np.uint8)
+    header.n_sections = len(placed)
+    header.payload_bytes = end
+    return buffer

@@ -10,6 +10,7 @@ import pytest
 import amf_selector
 from amf_selector import _encoding as enc
 from amf_selector import wire
+from helpers import response_header, with_sections
 
 
 def small_request(**extra):
@@ -176,38 +177,8 @@ def test_npz_round_trip(tmp_path):
         np.testing.assert_array_equal(loaded[name], np.asarray(value).astype(loaded[name].dtype))
 
 
-def _response(request_id=1, **fields):
-    header = wire.ResponseHeader()
-    header.magic = wire.RESPONSE_MAGIC
-    header.protocol_version = wire.PROTOCOL_VERSION
-    header.request_id = request_id
-    for key, value in fields.items():
-        setattr(header, key, value)
-    return header
-
-
-def _with_sections(header, arrays):
-    """Lay ``arrays`` ({Field: ndarray}) out like the selector and return the payload buffer."""
-    layout = []
-    end = 0
-    for field, array in arrays.items():
-        offset = wire.align_up(end) if layout else 0
-        layout.append((field, array, offset))
-        end = offset + array.nbytes
-    buffer = (ctypes.c_uint64 * max(1, -(-end // 8)))()
-    raw = np.frombuffer(buffer, dtype=np.uint8)
-    for i, (field, array, offset) in enumerate(layout):
-        entry = header.sections[i]
-        entry.field = field
-        entry.dtype = {"u": wire.DType.U32, "f": wire.DType.F64}[array.dtype.kind]
-        entry.ndim = 1
-        entry.shape[0] = array.size
-        entry.offset = offset
-        entry.nbytes = array.nbytes
-        raw[offset : offset + array.nbytes] = array.view(np.uint8)
-    header.n_sections = len(layout)
-    header.payload_bytes = end
-    return buffer
+_response = response_header
+_with_sections = with_sections
 
 
 def _good_arrays():

@@ -21,6 +21,7 @@ from amf_selector import _encoding as enc
 from amf_selector import _plans, wire
 from amf_selector._spin import MAX_SKIPPED_WINDOWS, SpinWindow
 from amf_selector.client import Client
+from helpers import response_header, with_sections
 
 KINDS = [wire.Kind.PING, *wire.KIND_SECTIONS]
 OBJECTIVES = ["amf", "vtl", "uncertainty", "uniform", "rebalance"]
@@ -151,34 +152,9 @@ def test_memory_views_are_made_once_per_address_and_size():
 def encode_response(
     request_id: int, arrays: dict[wire.Field, np.ndarray], **fields: int | float
 ) -> tuple[wire.ResponseHeader, ctypes.Array]:
-    """Lay out ``arrays`` like the selector does (0-d arrays are scalars) with a header."""
-    header = wire.ResponseHeader()
-    header.magic = wire.RESPONSE_MAGIC
-    header.protocol_version = wire.PROTOCOL_VERSION
-    header.request_id = request_id
-    for key, value in fields.items():
-        setattr(header, key, value)
-    placed, end = [], 0
-    for field, array in arrays.items():
-        offset = wire.align_up(end) if placed else 0
-        placed.append((field, array, offset))
-        end = offset + array.nbytes
-    buffer = (ctypes.c_uint64 * max(1, -(-end // 8)))()
-    raw = np.frombuffer(buffer, dtype=np.uint8)
-    codes = {"u4": wire.DType.U32, "f8": wire.DType.F64, "f4": wire.DType.F32}
-    for i, (field, array, offset) in enumerate(placed):
-        entry = header.sections[i]
-        entry.field = field
-        entry.dtype = codes[array.dtype.str[1:]]
-        entry.ndim = array.ndim
-        for k, extent in enumerate(array.shape):
-            entry.shape[k] = extent
-        entry.offset = offset
-        entry.nbytes = array.nbytes
-        raw[offset : offset + array.nbytes] = np.ascontiguousarray(array).reshape(-1).view(np.uint8)
-    header.n_sections = len(placed)
-    header.payload_bytes = end
-    return header, buffer
+    """Return a header and a payload laid out like the selector's for ``arrays``."""
+    header = response_header(request_id, **fields)
+    return header, with_sections(header, arrays)
 
 
 def random_answer(rng: np.random.Generator) -> tuple[dict[wire.Field, np.ndarray], int]:
