@@ -203,7 +203,7 @@ mod tests {
         for _ in 0..(1 + 1 + 1 + 2 + 1 + 4 + 1 + 8) {
             pattern.push(miss(&mut window) == Spun::No);
         }
-        let skipped = |n| std::iter::repeat(true).take(n);
+        let skipped = |n| std::iter::repeat_n(true, n);
         let expected: Vec<bool> = std::iter::once(false)
             .chain(skipped(1))
             .chain([false])
