@@ -45,12 +45,15 @@ fi
 step "installing Python packages into .venv"
 .venv/bin/python -m pip install --quiet --disable-pip-version-check -r python/requirements-dev.txt
 # The package, editable (Python changes need no reinstall) and built by maturin as the wheel is,
-# which also puts the binary beside python (.venv/bin/amf-selector). pip runs again only when
-# python/pyproject.toml changes; after a cargo build, that binary is refreshed by a copy.
+# which also puts the binary beside python (.venv/bin/amf-selector); maturin is the one pinned in
+# .venv (no isolated build environment to make; its build hook runs `maturin` from PATH). pip
+# runs again only when python/pyproject.toml changes; after a cargo build, that binary is
+# refreshed by a copy.
 stamp=.venv/.amf-selector-pyproject.sha256
 want=$(sha256sum python/pyproject.toml | cut -d' ' -f1)
 if [ "$(cat "$stamp" 2>/dev/null)" != "$want" ] || ! .venv/bin/python -c 'import amf_selector' 2>/dev/null; then
-  .venv/bin/python -m pip install --quiet --disable-pip-version-check --no-deps -e ./python
+  PATH="$PWD/.venv/bin:$PATH" .venv/bin/python -m pip install --quiet --disable-pip-version-check \
+    --no-deps --no-build-isolation -e ./python
   echo "$want" > "$stamp"
 fi
 cmp -s target/release/amf-selector .venv/bin/amf-selector ||

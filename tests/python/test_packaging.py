@@ -53,6 +53,9 @@ def test_every_dependency_is_pinned():
     loose = [r for r in requirements if "==" not in r and not r.startswith("numpy>=")]
     assert not loose, f"unpinned dependencies in python/pyproject.toml: {loose}"
     assert PYPROJECT["build-system"]["requires"] == ["maturin==1.16.0"]
+    # .venv's maturin (editable install, scripts/wheel_smoke.sh) is the build backend's.
+    dev = (REPO / "python" / "requirements-dev.txt").read_text(encoding="utf-8").splitlines()
+    assert pins(dev)["maturin"] == "1.16.0"
 
 
 @pytest.mark.parametrize("name", sorted(MIRRORS))
