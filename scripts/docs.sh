@@ -13,11 +13,18 @@ RUSTDOCFLAGS="${RUSTDOCFLAGS:-} -D warnings" cargo doc --release --no-deps --wor
 echo "==> Python API reference: pdoc"
 # The package and each of its public modules and subpackages (pdoc descends into those itself;
 # the package's __all__ would hide them). A subpackage whose framework is not installed in .venv
-# (e.g. torch) is left out with a note; any other import error fails the build.
-modules=$(PDOC_ALLOW_EXEC=1 .venv/bin/python - <<'PY'
+# (e.g. torch) is left out with a note; any other import error fails the build. One process
+# finds and documents them, so jax and mujoco are imported once.
+rm -rf target/python-doc
+# PDOC_ALLOW_EXEC: mujoco's glfw probe runs a subprocess at import, which pdoc blocks otherwise.
+PDOC_ALLOW_EXEC=1 .venv/bin/python - <<'PY'
 import importlib
 import pkgutil
 import sys
+from pathlib import Path
+
+import pdoc
+import pdoc.render
 
 import amf_selector
 
@@ -33,11 +40,7 @@ for info in pkgutil.iter_modules(amf_selector.__path__, "amf_selector."):
         print(f"    {info.name}: left out ({err.name} is not installed here)", file=sys.stderr)
         continue
     names.append(info.name)
-print(" ".join(names))
+pdoc.render.configure(docformat="numpy")
+pdoc.pdoc(*names, output_directory=Path("target/python-doc"))
 PY
-)
-rm -rf target/python-doc
-# PDOC_ALLOW_EXEC: mujoco's glfw probe runs a subprocess at import, which pdoc blocks otherwise.
-# shellcheck disable=SC2086  # one word per module
-PDOC_ALLOW_EXEC=1 .venv/bin/python -m pdoc --docformat numpy --output-directory target/python-doc $modules
 echo "    target/doc/amf_selector/index.html, target/python-doc/index.html"
