@@ -32,6 +32,9 @@ _HTML_LINK = re.compile(r"""<(?:a|img)\b[^>]*?\b(?:href|src)\s*=\s*["']([^"']+)[
 _HTML_ID = re.compile(r"""<[a-z]+\b[^>]*?\b(?:id|name)\s*=\s*["']([^"']+)["']""")
 _CODE_SPAN = re.compile(r"(`+)(.+?)\1")
 _DESIGN_REF = re.compile(r"docs/design\.md(#[A-Za-z0-9_-]+)?")
+#: A design document that is not the repository's: the upper-case DESIGN.md, or a path out of
+#: the checkout into the notes folder that sits beside it on the development machines.
+_OUTSIDE_DESIGN = re.compile(r"DESIGN\.md|(?:\.\.|/work)/+shared\b")
 
 
 def tracked(*patterns: str) -> list[Path]:
@@ -131,7 +134,9 @@ def test_the_checker_finds_broken_links(tmp_path):
     assert broken(doc, "https://example.org/nowhere") is None
     assert "no such file" in broken(doc, "docs/no-such-file.md")
     assert "no heading" in broken(doc, "docs/design.md#no-such-section")
-    assert "leaves the repository" in broken(doc, "../shared/DESIGN.md")
+    assert "leaves the repository" in broken(doc, "../outside/notes.md")
+    assert _OUTSIDE_DESIGN.search("semantics: DESIGN.md §3")
+    assert not _OUTSIDE_DESIGN.search("semantics: docs/design.md#3-wire-contract")
     sample = tmp_path / "x.md"
     sample.write_text("# A\n```\n[fenced](nowhere.md)\n```\n[b](nowhere.md) `[c](x.md)`\n")
     assert [t for _, t in links(sample)] == ["nowhere.md"]
@@ -163,9 +168,7 @@ def test_code_references_to_the_design_name_existing_sections():
         name = path.relative_to(REPO)
         for number, line in enumerate(text.splitlines(), 1):
             where = f"{name}:{number}"
-            if not itself and any(
-                outside in line for outside in ("DESIGN.md", "../shared", "/work/shared")
-            ):
+            if not itself and _OUTSIDE_DESIGN.search(line):
                 problems.append(f"{where}: cites a design document outside the repository")
             for fragment in [] if itself else _DESIGN_REF.findall(line):
                 if fragment and fragment[1:] not in anchors(REPO / DESIGN):
