@@ -1,4 +1,4 @@
-//! The product kernel of GP requests (DESIGN.md §3, "GP request"):
+//! The product kernel of GP requests (docs/design.md#gp-request):
 //!
 //! ```text
 //! k((s, c), (s', c')) = σ_p² · k_s(‖s − s'‖/ℓ_s) · k_c(‖f_c − f_c'‖/ℓ_c)
@@ -38,6 +38,7 @@ pub fn squared_distance(a: &[f32], b: &[f32]) -> f64 {
 /// One factor of the product kernel: a profile and a lengthscale.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Factor {
+    /// The radial profile.
     pub kernel: Kernel,
     /// 1/ℓ².
     inv_l2: f64,
