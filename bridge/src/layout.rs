@@ -8,7 +8,7 @@ use core::mem::{align_of, offset_of, size_of};
 use serde::Serialize;
 use std::collections::BTreeMap;
 
-use crate::outcome::ComputeMode;
+use crate::outcome::{ComputeDevice, ComputeMode, CrossPrecision, DeviceFallback};
 use crate::service::ServiceNames;
 use crate::view::{Kernel, Objective};
 use crate::wire::*;
@@ -53,6 +53,10 @@ pub struct WireLayout {
     pub objectives: BTreeMap<&'static str, u32>,
     pub kinds: BTreeMap<&'static str, u32>,
     pub modes: BTreeMap<&'static str, u32>,
+    /// Codes of the `compute_device`, `cross_precision` and `device_fallback` response scalars.
+    pub compute_devices: BTreeMap<&'static str, u32>,
+    pub cross_precisions: BTreeMap<&'static str, u32>,
+    pub device_fallbacks: BTreeMap<&'static str, u32>,
     /// GP kernel profiles (header field `kernel`).
     pub kernels: BTreeMap<&'static str, u32>,
     /// Service names with `{instance}` where the instance name goes.
@@ -175,6 +179,18 @@ pub fn wire_layout() -> WireLayout {
         modes: ComputeMode::ALL
             .iter()
             .map(|m| (m.name(), m.code()))
+            .collect(),
+        compute_devices: ComputeDevice::ALL
+            .iter()
+            .map(|d| (d.name(), d.code()))
+            .collect(),
+        cross_precisions: CrossPrecision::ALL
+            .iter()
+            .map(|p| (p.name(), p.code()))
+            .collect(),
+        device_fallbacks: DeviceFallback::ALL
+            .iter()
+            .map(|f| (f.name(), f.code()))
             .collect(),
         kernels: Kernel::ALL.iter().map(|k| (k.name(), k.code())).collect(),
         services: ServiceNames::template(),

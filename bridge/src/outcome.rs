@@ -68,6 +68,82 @@ pub struct SamplingSummary {
     pub top_pick_confidence: f64,
 }
 
+/// Where a ranking's dense products ran.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ComputeDevice {
+    #[default]
+    Cpu,
+    Cuda,
+}
+
+/// Arithmetic of a ranking's target × candidate cross products.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum CrossPrecision {
+    /// The objective has no cross products (`uncertainty`, `vtl` through the target moment,
+    /// `uniform`, `rebalance`).
+    #[default]
+    None,
+    F32,
+    /// TF32 tensor-core products with f32 accumulation (GPU only, when configured).
+    Tf32,
+    F64,
+}
+
+/// Why a selector configured for a GPU (`engine.device` "cuda" or "auto") computed a ranking
+/// on the CPU.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum DeviceFallback {
+    /// None: the ranking ran where it was configured to (or the selector is CPU-only).
+    #[default]
+    None,
+    /// `auto`: the cross products are below `engine.gpu_min_gflop`, where the CPU is as fast.
+    SmallRequest,
+    /// The GPU backend does not implement this route (one-row-block or moment `vtl`, sampled
+    /// rankings, `uniform`, `rebalance`, pool and GP requests' own reductions).
+    Unsupported,
+    /// `auto` on a machine without a usable GPU.
+    NoGpu,
+    /// The GPU had too little free memory (or budget) for the request.
+    Memory,
+    /// A GPU call failed (the CPU then computed the ranking; the selector log has the error).
+    GpuError,
+}
+
+macro_rules! wire_codes {
+    ($t:ty { $($variant:ident = $code:expr, $name:expr;)* }) => {
+        impl $t {
+            pub const ALL: &'static [$t] = &[$(<$t>::$variant,)*];
+            pub fn code(self) -> u32 { match self { $(<$t>::$variant => $code,)* } }
+            pub fn from_code(code: u32) -> Option<Self> {
+                match code { $($code => Some(<$t>::$variant),)* _ => None }
+            }
+            pub fn name(self) -> &'static str { match self { $(<$t>::$variant => $name,)* } }
+        }
+    };
+}
+
+wire_codes!(ComputeDevice { Cpu = 0, "cpu"; Cuda = 1, "cuda"; });
+wire_codes!(CrossPrecision { None = 0, "none"; F32 = 1, "f32"; Tf32 = 2, "tf32"; F64 = 3, "f64"; });
+wire_codes!(DeviceFallback {
+    None = 0, "none";
+    SmallRequest = 1, "small_request";
+    Unsupported = 2, "unsupported";
+    NoGpu = 3, "no_gpu";
+    Memory = 4, "memory";
+    GpuError = 5, "gpu_error";
+});
+
+/// Where and how a ranking was computed (response sections 47-49).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct DeviceReport {
+    pub device: ComputeDevice,
+    pub precision: CrossPrecision,
+    pub fallback: DeviceFallback,
+}
+
 /// Wall-clock time of each phase, in microseconds.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
 pub struct Timings {
@@ -92,6 +168,10 @@ pub struct RankOutcome {
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub sampling: Option<SamplingSummary>,
     pub timings: Timings,
+    /// Where the dense products ran, in which precision, and why not on the GPU if one was
+    /// configured.
+    #[serde(default)]
+    pub device: DeviceReport,
 }
 
 /// The answer to any request kind: the ranking, plus what only some kinds report.

@@ -2,7 +2,8 @@
 
 use crate::error::{fail, WireError};
 use crate::outcome::{
-    Answer, ComputeMode, RankOutcome, RankedTask, SamplingSummary, TaskDiagnostics, Timings,
+    Answer, ComputeDevice, ComputeMode, CrossPrecision, DeviceFallback, DeviceReport, RankOutcome,
+    RankedTask, SamplingSummary, TaskDiagnostics, Timings,
 };
 use crate::sections::{SectionTable, SectionWriter};
 use crate::wire::{
@@ -106,6 +107,10 @@ fn encode_with(
             &[sampling.top_pick_confidence],
         );
     }
+    let device = &outcome.device;
+    writer.push_u32(FieldId::ComputeDevice, &[], &[device.device.code()]);
+    writer.push_u32(FieldId::CrossPrecision, &[], &[device.precision.code()]);
+    writer.push_u32(FieldId::DeviceFallback, &[], &[device.fallback.code()]);
     extra(&mut writer);
 
     let mut header = empty_header(request_id);
@@ -317,6 +322,7 @@ pub fn decode_answer(header: &ResponseHeader, payload: &[u8]) -> Result<Answer, 
             ),
         })
         .transpose()?;
+    let device = decode_device(&table)?;
     let outcome = RankOutcome {
         ranking: tasks
             .iter()
@@ -339,11 +345,44 @@ pub fn decode_answer(header: &ResponseHeader, payload: &[u8]) -> Result<Answer, 
             compute_us: header.compute_seconds * 1e6,
             encode_us: header.encode_seconds * 1e6,
         },
+        device,
     };
     Ok(Answer {
         outcome,
         kernel_residual,
         feature_rank,
+    })
+}
+
+/// The three device scalars of a ranking (required from protocol v3 on).
+fn decode_device(table: &SectionTable<'_>) -> Result<DeviceReport, WireError> {
+    let code = |field: FieldId| -> Result<u32, WireError> {
+        match table.require(field)?.u32()? {
+            [v] => Ok(*v),
+            _ => fail(
+                ErrorCode::BadShape,
+                field,
+                format!("{} must be a scalar", field.name()),
+            ),
+        }
+    };
+    let unknown = |field: FieldId, value: u32| {
+        WireError::new(
+            ErrorCode::BadParameter,
+            field,
+            format!("unknown {} code {value}", field.name()),
+        )
+    };
+    let device = code(FieldId::ComputeDevice)?;
+    let precision = code(FieldId::CrossPrecision)?;
+    let fallback = code(FieldId::DeviceFallback)?;
+    Ok(DeviceReport {
+        device: ComputeDevice::from_code(device)
+            .ok_or_else(|| unknown(FieldId::ComputeDevice, device))?,
+        precision: CrossPrecision::from_code(precision)
+            .ok_or_else(|| unknown(FieldId::CrossPrecision, precision))?,
+        fallback: DeviceFallback::from_code(fallback)
+            .ok_or_else(|| unknown(FieldId::DeviceFallback, fallback))?,
     })
 }
 
@@ -379,7 +418,41 @@ mod tests {
             mode,
             sampling,
             timings: Timings::default(),
+            device: DeviceReport::default(),
         }
+    }
+
+    #[test]
+    fn the_device_report_round_trips_and_unknown_codes_are_refused() {
+        let mut sent = outcome(ComputeMode::Exact, None);
+        sent.device = DeviceReport {
+            device: ComputeDevice::Cuda,
+            precision: CrossPrecision::Tf32,
+            fallback: DeviceFallback::None,
+        };
+        let (header, words) = encode_outcome(8, &sent);
+        let got = decode_response(&header, &words_as_bytes(&words)).unwrap();
+        assert_eq!(got.device, sent.device);
+        for fallback in DeviceFallback::ALL {
+            sent.device.fallback = *fallback;
+            let (header, words) = encode_outcome(9, &sent);
+            let got = decode_response(&header, &words_as_bytes(&words)).unwrap();
+            assert_eq!(got.device.fallback, *fallback);
+        }
+        // A lying code in the compute_device section is refused with the field named.
+        let (header, mut words) = encode_outcome(10, &sent);
+        let entry = header.sections[..header.n_sections as usize]
+            .iter()
+            .find(|e| e.field == FieldId::ComputeDevice.code())
+            .unwrap();
+        let word = (entry.offset / 8) as usize;
+        words[word] = 7;
+        let err = decode_response(&header, &words_as_bytes(&words)).unwrap_err();
+        assert_eq!(err.field, FieldId::ComputeDevice);
+        assert!(
+            err.message.contains("unknown compute_device code 7"),
+            "{err:?}"
+        );
     }
 
     #[test]

@@ -18,7 +18,7 @@ pub const REQUEST_MAGIC: u32 = u32::from_le_bytes(*b"AMFq");
 /// `b"AMFr"` read as a little-endian u32: the first field of every response header.
 pub const RESPONSE_MAGIC: u32 = u32::from_le_bytes(*b"AMFr");
 /// Bumped on every incompatible change of anything in this file.
-pub const PROTOCOL_VERSION: u32 = 2;
+pub const PROTOCOL_VERSION: u32 = 3;
 /// Capacity of a header's section table.
 pub const MAX_SECTIONS: usize = 16;
 /// Every section starts at a multiple of this many bytes from the payload start.
@@ -312,6 +312,10 @@ field_ids! {
     SessionKappa = 44, "session_kappa";
     SessionRows = 45, "session_rows";
     SessionBytes = 46, "session_bytes";
+    // Response scalars of every ranking: where and how it was computed (protocol v3).
+    ComputeDevice = 47, "compute_device";
+    CrossPrecision = 48, "cross_precision";
+    DeviceFallback = 49, "device_fallback";
     // Header fields and parameters, named by errors.
     Header = 64, "header";
     Payload = 65, "payload";

@@ -682,6 +682,7 @@ fn outcome() -> RankOutcome {
         mode: ComputeMode::Exact,
         sampling: None,
         timings: Timings::default(),
+        device: Default::default(),
     }
 }
 

@@ -28,6 +28,9 @@ from .wire import (
     REQUEST_MAGIC,
     REQUEST_SECTIONS,
     RESPONSE_MAGIC,
+    ComputeDevice,
+    CrossPrecision,
+    DeviceFallback,
     DType,
     ErrorCode,
     Field,
@@ -716,6 +719,9 @@ def decode_response(
         mode = Mode(header.mode)
     except ValueError as err:
         raise ProtocolError(f"unknown compute mode {header.mode} in the response") from err
+    device = _code(ComputeDevice, scalar(Field.COMPUTE_DEVICE, DType.U32))
+    precision = _code(CrossPrecision, scalar(Field.CROSS_PRECISION, DType.U32))
+    fallback = _code(DeviceFallback, scalar(Field.DEVICE_FALLBACK, DType.U32))
     sampling = None
     if mode is Mode.SAMPLED:
         stderr = take(Field.SCORE_STDERR, DType.F64)
@@ -752,7 +758,20 @@ def decode_response(
         request_id=int(request_id),
         kernel_residual=math.nan if residual is None else float(residual),
         feature_rank=None if rank is None else int(rank),
+        device=device,
+        cross_precision=precision,
+        device_fallback=fallback,
     )
+
+
+def _code(table: type[ComputeDevice | CrossPrecision | DeviceFallback], value: Any) -> str:
+    """Return the wire name of a required device scalar of a ranking (protocol v3)."""
+    if value is None:
+        raise ProtocolError(f"the response lacks its {table.__name__} section")
+    try:
+        return table(int(value)).wire_name
+    except ValueError as err:
+        raise ProtocolError(f"unknown {table.__name__} code {value} in the response") from err
 
 
 @dataclass(frozen=True)

@@ -118,6 +118,15 @@ class Ranking:
         None for other kinds.
     sampling : Sampling or None
         Sampled rankings only: sample size, standard errors, top-pick confidence.
+    device : str
+        Where the dense products ran: ``"cpu"`` or ``"cuda"`` (the selector's
+        ``engine.device`` setting chooses; see the README's GPU section).
+    cross_precision : str
+        Arithmetic of the target x candidate cross products: ``"f32"``, ``"tf32"`` (GPU,
+        when configured), ``"f64"``, or ``"none"`` for objectives without them.
+    device_fallback : str
+        Why a selector configured for a GPU computed this ranking on the CPU: ``"none"``,
+        ``"small_request"``, ``"unsupported"``, ``"no_gpu"``, ``"memory"`` or ``"gpu_error"``.
     """
 
     tasks: np.ndarray
@@ -130,6 +139,9 @@ class Ranking:
     kernel_residual: float = math.nan
     feature_rank: int | None = None
     sampling: Sampling | None = None
+    device: str = "cpu"
+    cross_precision: str = "none"
+    device_fallback: str = "none"
 
     @property
     def ranking(self) -> list[tuple[int, float]]:
@@ -204,6 +216,10 @@ class Ranking:
         if self.timings:
             parts = ", ".join(f"{k} {v * 1e3:.3f} ms" for k, v in self.timings.items())
             lines.append(f"timings: {parts} (mode {self.mode})")
+        fallback = (
+            "" if self.device_fallback == "none" else f", CPU fallback: {self.device_fallback}"
+        )
+        lines.append(f"device: {self.device} ({self.cross_precision} cross products{fallback})")
         return "\n".join(lines)
 
     def __repr__(self) -> str:
@@ -245,6 +261,11 @@ class Ranking:
             "mode": self.mode,
             "timings": dict(self.timings),
             "request_id": self.request_id,
+            "device": {
+                "device": self.device,
+                "precision": self.cross_precision,
+                "fallback": self.device_fallback,
+            },
             **extra,
         }
 
@@ -256,6 +277,7 @@ class Ranking:
         ``null`` diagnostics become NaN.
         """
         ranking = data.get("ranking", [])
+        device = data.get("device") or {}
         diagnostics = sorted(data.get("diagnostics", []), key=lambda d: int(d["task"]))
 
         def floats(key: str) -> np.ndarray:
@@ -288,6 +310,9 @@ class Ranking:
             kernel_residual=_from_json_float(data.get("kernel_residual")),
             feature_rank=None if data.get("feature_rank") is None else int(data["feature_rank"]),
             sampling=None if data.get("sampling") is None else Sampling.from_dict(data["sampling"]),
+            device=str(device.get("device", "cpu")),
+            cross_precision=str(device.get("precision", "none")),
+            device_fallback=str(device.get("fallback", "none")),
         )
 
 

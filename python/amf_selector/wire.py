@@ -30,7 +30,7 @@ REQUEST_MAGIC: int = int.from_bytes(b"AMFq", "little")
 #: ``b"AMFr"`` read as a little-endian u32: the first field of every response header.
 RESPONSE_MAGIC: int = int.from_bytes(b"AMFr", "little")
 #: Bumped on every incompatible change of the wire format.
-PROTOCOL_VERSION: int = 2
+PROTOCOL_VERSION: int = 3
 #: Capacity of a header's section table.
 MAX_SECTIONS: int = 16
 #: Every section starts at a multiple of this many bytes from the payload start.
@@ -277,6 +277,10 @@ class Field(_WireEnum):
     SESSION_KAPPA = 44
     SESSION_ROWS = 45
     SESSION_BYTES = 46
+    # Response scalars of every ranking: where and how it was computed (protocol v3).
+    COMPUTE_DEVICE = 47
+    CROSS_PRECISION = 48
+    DEVICE_FALLBACK = 49
     # Header fields and parameters, named by errors.
     HEADER = 64
     PAYLOAD = 65
@@ -335,6 +339,33 @@ class Mode(_WireEnum):
 
     EXACT = 0
     SAMPLED = 1
+
+
+class ComputeDevice(_WireEnum):
+    """Where a ranking's dense products ran."""
+
+    CPU = 0
+    CUDA = 1
+
+
+class CrossPrecision(_WireEnum):
+    """Arithmetic of a ranking's target x candidate cross products."""
+
+    NONE = 0
+    F32 = 1
+    TF32 = 2
+    F64 = 3
+
+
+class DeviceFallback(_WireEnum):
+    """Why a selector configured for a GPU computed a ranking on the CPU."""
+
+    NONE = 0
+    SMALL_REQUEST = 1
+    UNSUPPORTED = 2
+    NO_GPU = 3
+    MEMORY = 4
+    GPU_ERROR = 5
 
 
 class SectionSpec(NamedTuple):
@@ -416,6 +447,9 @@ RESPONSE_SECTIONS: tuple[SectionSpec, ...] = (
     SectionSpec(Field.DIAG_MEAN_VARIANCE, DType.F64, ("T",)),
     SectionSpec(Field.DIAG_EFFECTIVE_SAMPLE_SIZE, DType.F64, ("T",)),
     SectionSpec(Field.DIAG_TARGET_COUNT, DType.U32, ("T",)),
+    SectionSpec(Field.COMPUTE_DEVICE, DType.U32, ()),
+    SectionSpec(Field.CROSS_PRECISION, DType.U32, ()),
+    SectionSpec(Field.DEVICE_FALLBACK, DType.U32, ()),
 )
 
 #: Response sections that only some answers carry: GP answers the kernel's residual and rank,
@@ -513,7 +547,10 @@ __all__ = [
     "SESSION_APPEND_SECTIONS",
     "SESSION_OPEN_SECTIONS",
     "SESSION_RANK_SECTIONS",
+    "ComputeDevice",
+    "CrossPrecision",
     "DType",
+    "DeviceFallback",
     "ErrorCode",
     "Field",
     "Kernel",

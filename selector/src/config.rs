@@ -9,7 +9,7 @@ use amf_bridge::limits::{Limits, ParamDefaults, SessionLimits};
 use amf_bridge::transport::Qos;
 use serde::{Deserialize, Serialize};
 
-use crate::engine::EngineOptions;
+use crate::engine::{Device, EngineOptions, GpuOptions, GpuPrecision};
 use crate::handler::HandlerConfig;
 
 /// The whole configuration file.
@@ -62,13 +62,49 @@ pub struct EngineConfig {
     /// Absent: always exact.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub exact_budget_gflop: Option<f64>,
+    /// Where the dense products run: "cpu" (default; CUDA is never loaded), "cuda" (the GPU
+    /// for every ranking it implements; the selector refuses to start without one), or
+    /// "auto" (the GPU when one is usable and the ranking's work reaches `gpu_min_gflop`,
+    /// else the CPU). A ranking the GPU cannot hold or that fails there runs on the CPU, and
+    /// its answer says so (`device_fallback`).
+    pub device: Device,
+    /// CUDA device ordinal.
+    pub cuda_device: usize,
+    /// Arithmetic of the GPU's cross products: "f32" (default) or "tf32" (tensor cores, about
+    /// 8x faster on an H100; score agreement with f64 in the README's GPU table).
+    pub gpu_precision: GpuPrecision,
+    /// With device = "auto": work in GFLOP (cross products and candidate transforms) from
+    /// which a ranking goes to the GPU.
+    pub gpu_min_gflop: f64,
+    /// Most GPU memory one ranking may take (and the selector's pool keeps between
+    /// rankings), in MiB; also capped by the memory free at the time.
+    pub gpu_memory_mib: u64,
 }
 
 impl Default for EngineConfig {
     fn default() -> Self {
+        let gpu = GpuOptions::default();
         Self {
             threads: 2,
             exact_budget_gflop: None,
+            device: gpu.device,
+            cuda_device: gpu.ordinal,
+            gpu_precision: gpu.precision,
+            gpu_min_gflop: gpu.min_flops / 1e9,
+            gpu_memory_mib: gpu.memory_budget_bytes >> 20,
+        }
+    }
+}
+
+impl EngineConfig {
+    /// The GPU options of the engine.
+    pub fn gpu_options(&self) -> GpuOptions {
+        GpuOptions {
+            device: self.device,
+            ordinal: self.cuda_device,
+            precision: self.gpu_precision,
+            min_flops: self.gpu_min_gflop * 1e9,
+            memory_budget_bytes: self.gpu_memory_mib.saturating_mul(1 << 20),
         }
     }
 }
@@ -82,6 +118,7 @@ impl Config {
             engine: EngineOptions {
                 threads: self.engine.threads,
                 exact_budget_flops: self.engine.exact_budget_gflop.map(|g| g * 1e9),
+                gpu: self.engine.gpu_options(),
             },
         }
     }
@@ -222,6 +259,18 @@ impl Config {
                 ));
             }
         }
+        if !(self.engine.gpu_min_gflop >= 0.0 && self.engine.gpu_min_gflop.is_finite()) {
+            return Err(format!(
+                "engine.gpu_min_gflop must be finite and >= 0, got {}",
+                self.engine.gpu_min_gflop
+            ));
+        }
+        if self.engine.gpu_memory_mib < 64 {
+            return Err(format!(
+                "engine.gpu_memory_mib is {}; a GPU ranking needs at least 64 MiB",
+                self.engine.gpu_memory_mib
+            ));
+        }
         if self.service.qos.max_clients == 0 || self.service.qos.max_active_requests_per_client == 0
         {
             return Err(
@@ -266,12 +315,38 @@ mod tests {
                 "[engine]\nexact_budget_gflop = -1.0\n",
                 "engine.exact_budget_gflop",
             ),
+            ("[engine]\ngpu_min_gflop = -2.0\n", "engine.gpu_min_gflop"),
+            ("[engine]\ngpu_memory_mib = 1\n", "engine.gpu_memory_mib"),
         ] {
             let config: Config = toml::from_str(text).unwrap();
             let err = config.check().unwrap_err();
             assert!(err.contains(needle), "{text}: {err}");
         }
         assert!(Config::default().check().is_ok());
+    }
+
+    #[test]
+    fn the_engine_device_is_cpu_by_default_and_parses_its_three_values() {
+        assert_eq!(Config::default().engine.device, Device::Cpu);
+        for (text, device) in [
+            ("cpu", Device::Cpu),
+            ("cuda", Device::Cuda),
+            ("auto", Device::Auto),
+        ] {
+            let config: Config =
+                toml::from_str(&format!("[engine]\ndevice = \"{text}\"\n")).unwrap();
+            assert_eq!(config.engine.device, device);
+            assert_eq!(config.handler().engine.gpu.device, device);
+        }
+        let err = toml::from_str::<Config>("[engine]\ndevice = \"gpu\"\n").unwrap_err();
+        assert!(err.to_string().contains("cuda"), "{err}");
+        let config: Config =
+            toml::from_str("[engine]\ngpu_precision = \"tf32\"\ngpu_memory_mib = 1024\n").unwrap();
+        let gpu = config.handler().engine.gpu;
+        assert_eq!(
+            (gpu.precision, gpu.memory_budget_bytes),
+            (GpuPrecision::Tf32, 1 << 30)
+        );
     }
 
     #[test]

@@ -95,6 +95,7 @@ pub fn answer_request(
         }
         RequestKind::Rank | RequestKind::Ping => {
             let view = decode_request(header, payload, limits, defaults)?;
+            engine::backend::register_request_memory(&config.engine.gpu, payload);
             let decoded = Instant::now();
             let answer = engine::rank(&view, &config.engine).map(Answer::from);
             (answer, decoded - started, decoded)
@@ -274,6 +275,7 @@ fn answer_session(
                 }
             }
             let mut view = decode_session_rank(header, payload, limits, defaults, session.dim())?;
+            engine::backend::register_request_memory(&config.engine.gpu, payload);
             view.params.noise_var = session.noise_var();
             view.params.prior_var = session.prior_var();
             let decoded = Instant::now();

@@ -4,8 +4,14 @@
 //! as a library, and the `amf-selector` binary around it: the long-lived iceoryx2 service and
 //! an offline mode on `.npz` files. The engine never sees iceoryx2; the wire contract and its
 //! validation live in the `amf-bridge` crate.
+//!
+//! `unsafe` code is confined to [`cuda`], the audited boundary to the CUDA driver and
+//! libraries (every block there carries a `// SAFETY:` note); everywhere else it is refused.
+
+#![deny(unsafe_code)]
 
 pub mod config;
+pub mod cuda;
 pub mod engine;
 pub mod fault_injection;
 pub mod gp;

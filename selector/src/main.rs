@@ -103,7 +103,11 @@ fn run(cli: Cli) -> Result<(), Box<dyn std::error::Error>> {
             config,
         } => {
             let config = Config::load(config.as_deref())?;
-            let outcome = offline::rank_file(&input, &config.handler())?;
+            let handler = config.handler();
+            amf_selector::engine::backend::init(&handler.engine.gpu).map_err(|e| {
+                format!("engine.device = \"cuda\", but {e} (use device = \"auto\" to fall back to the CPU)")
+            })?;
+            let outcome = offline::rank_file(&input, &handler)?;
             if output.as_os_str() == "-" {
                 println!("{}", serde_json::to_string_pretty(&outcome)?);
             } else {

@@ -44,6 +44,8 @@ pub enum ServeError {
     StateDir(#[from] amf_bridge::transport::StateDirError),
     #[error("service.shm_dir {dir} is not a directory")]
     ShmNotADirectory { dir: String },
+    #[error("engine.device = \"cuda\", but {0} (use device = \"auto\" to fall back to the CPU)")]
+    Gpu(crate::cuda::GpuError),
 }
 
 /// Free bytes of the filesystem behind `dir`.
@@ -99,6 +101,13 @@ pub fn serve(config: &Config) -> Result<(), ServeError> {
     // Owner-only state: refuse a /tmp/iceoryx2 of another user before writing into it.
     log_restricted(secure_state_dirs()?);
     let handler = config.handler();
+    // Before the first request: a GPU the configuration asks for is initialised now (context,
+    // libraries, kernels compiled), and its absence stops a `cuda` selector here.
+    if let Some(info) =
+        crate::engine::backend::init(&handler.engine.gpu).map_err(ServeError::Gpu)?
+    {
+        tracing::info!(gpu = %info.name, ordinal = info.ordinal, "dense products on the GPU");
+    }
     let node = NodeBuilder::new()
         .signal_handling_mode(SignalHandlingMode::HandleTerminationRequests)
         .create::<Ipc>()

@@ -16,11 +16,11 @@
 //! over targets this stays below ~1e-5 on these requests (printed), so 1e-4 leaves a 10×
 //! margin without hiding a wrong formula (those show up at 1e-2 or worse).
 
-use amf_bridge::outcome::{ComputeMode, RankOutcome};
+use amf_bridge::outcome::{ComputeDevice, ComputeMode, DeviceFallback, RankOutcome};
 use amf_bridge::view::{MatrixView, Objective, RankParams, RankRequestView};
 use amf_selector::engine::{
-    rank, rank_in_session_profiled, rank_profiled, EngineErrorKind, EngineOptions, Precision,
-    SessionPosterior, Space, Tuning,
+    backend, rank, rank_in_session_profiled, rank_profiled, Device, EngineErrorKind, EngineOptions,
+    GpuOptions, GpuPrecision, Precision, SessionPosterior, Space, Tuning,
 };
 
 // ---------------------------------------------------------------------------------------------
@@ -1749,5 +1749,448 @@ fn large_request_timing() {
             out.timings.compute_us,
             out.picks
         );
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// The GPU backend against the same reference
+// ---------------------------------------------------------------------------------------------
+//
+// The `gpu_*` tests need an NVIDIA GPU and the CUDA libraries: `scripts/gpu_test.sh` runs them
+// on such a machine (`--ignored`), and their results are committed under benches/results/.
+// The two device tests after them run everywhere and check what a machine without a GPU does
+// with `device = "auto"` and `"cuda"`.
+
+/// TF32 products (10-bit mantissa inputs): the score tolerance the tests allow, and the
+/// near-tie width within which picks may differ; the measured errors are printed.
+const TF32_TOL: f64 = 1e-2;
+
+fn gpu_options(precision: GpuPrecision) -> EngineOptions {
+    EngineOptions {
+        gpu: GpuOptions {
+            device: Device::Cuda,
+            precision,
+            min_flops: 0.0,
+            ..GpuOptions::default()
+        },
+        ..EngineOptions::default()
+    }
+}
+
+/// The GPU paths: f64, f32 and TF32 cross products, each with the default chunking and with
+/// 2 KiB cross-product chunks (several target chunks and one-block candidate panels).
+fn gpu_paths() -> Vec<(&'static str, Path)> {
+    let mut out = Vec::new();
+    for (name, precision, gpu, tol) in [
+        ("gpu f64", Precision::F64, GpuPrecision::F32, EXACT_TOL),
+        ("gpu f32", Precision::F32, GpuPrecision::F32, F32_TOL),
+        ("gpu tf32", Precision::F32, GpuPrecision::Tf32, TF32_TOL),
+    ] {
+        for cross_bytes in [None, Some(2048)] {
+            out.push((
+                name,
+                Path {
+                    opts: gpu_options(gpu),
+                    tuning: Tuning {
+                        precision: Some(precision),
+                        gpu_cross_bytes: cross_bytes,
+                        ..Tuning::default()
+                    },
+                    tol,
+                },
+            ));
+        }
+    }
+    out
+}
+
+/// Runs a GPU path and fails unless the GPU computed it.
+fn run_gpu(req: &Req, path: &Path, label: &str) -> RankOutcome {
+    let out = run_path(req, path);
+    assert_eq!(
+        out.device.device,
+        ComputeDevice::Cuda,
+        "{label}: ran on the CPU ({:?})",
+        out.device.fallback
+    );
+    out
+}
+
+fn require_gpu() {
+    if let Err(e) = backend::init(&gpu_options(GpuPrecision::F32).gpu) {
+        panic!("this test needs a usable NVIDIA GPU: {e}");
+    }
+}
+
+/// Random requests (d ∈ {1, 3, 17, 64}, n_D ∈ {0, small, > d}, `amf`, `vtl`, `uncertainty`,
+/// B ∈ {1, 3, 5}, normalize on and off) and the adversarial ones, on every GPU path.
+#[test]
+#[ignore = "needs an NVIDIA GPU: scripts/gpu_test.sh"]
+fn gpu_paths_match_dense_reference() {
+    require_gpu();
+    for (name, path) in gpu_paths() {
+        reset_worst();
+        let mut rng = SplitMix(20_260_301);
+        let mut cases = 0;
+        for d in [1usize, 3, 17, 64] {
+            for n_d_kind in 0..3 {
+                for objective in info_objectives() {
+                    for normalize in [true, false] {
+                        let n_d = match n_d_kind {
+                            0 => 0,
+                            1 => 1 + rng.below(5),
+                            _ => d + 1 + rng.below(10),
+                        };
+                        let batch = [1, 3, 5][cases % 3];
+                        let req = random_request(&mut rng, d, n_d, objective, normalize, batch);
+                        let label = format!(
+                            "{name} {:?} case {cases}: d={d} n_D={n_d} {} normalize={normalize} B={batch}",
+                            path.tuning.gpu_cross_bytes,
+                            objective.name()
+                        );
+                        let out = run_gpu(&req, &path, &label);
+                        check_outcome(&req, &label, &path, out);
+                        cases += 1;
+                    }
+                }
+            }
+        }
+        report_worst(&format!("{name} random {:?}", path.tuning.gpu_cross_bytes));
+        reset_worst();
+        for (label, req) in adversarial_cases() {
+            let label = format!("{name} {label}");
+            let out = run_gpu(&req, &path, &label);
+            check_outcome(&req, &label, &path, out);
+        }
+        report_worst(&format!(
+            "{name} adversarial {:?}",
+            path.tuning.gpu_cross_bytes
+        ));
+    }
+}
+
+/// Sessions ranked on the GPU (C built from the session's weight- or function-space factor).
+#[test]
+#[ignore = "needs an NVIDIA GPU: scripts/gpu_test.sh"]
+fn gpu_sessions_match_dense_reference() {
+    require_gpu();
+    let mut rng = SplitMix(20_260_302);
+    let mut spaces = std::collections::BTreeSet::new();
+    let (_, path) = gpu_paths().remove(0); // f64 products: the session math is what is tested
+    for d in [3usize, 17, 64] {
+        for objective in info_objectives() {
+            for n_d in [0, 1 + rng.below(5), d + 1 + rng.below(10)] {
+                let req = random_request(&mut rng, d, n_d, objective, true, 3);
+                let p = req.params;
+                let view = req.view();
+                let kappa = amf_selector::engine::kappa_of(view.targets).unwrap();
+                let mut session =
+                    SessionPosterior::new(d, p.noise_var, p.prior_var, kappa).unwrap();
+                let rows = MatrixView::new(&req.cond, req.n_cond(), d).unwrap();
+                session.append(rows, &EngineOptions::default()).unwrap();
+                spaces.insert(format!("{:?}", session.space()));
+                let mut bare = req.clone();
+                bare.cond.clear();
+                let (out, _) =
+                    rank_in_session_profiled(&bare.view(), &session, &path.opts, &path.tuning)
+                        .unwrap();
+                let label = format!("gpu session d={d} n_D={n_d} {}", objective.name());
+                assert_eq!(out.device.device, ComputeDevice::Cuda, "{label}");
+                check_outcome(&req, &label, &path, out);
+            }
+        }
+    }
+    assert_eq!(spaces.len(), 2, "both session spaces: {spaces:?}");
+    report_worst("gpu sessions");
+}
+
+/// The mid-size request of [`paths_agree_on_a_mid_size_request`] (N = 3000 in 12 target
+/// chunks with small cross chunks, 16 blocks, B = 3): every GPU path against the CPU's f64
+/// weight-space path, scores to the path's tolerance, the same picks unless at a near-tie.
+#[test]
+#[ignore = "needs an NVIDIA GPU: scripts/gpu_test.sh"]
+fn gpu_paths_agree_with_the_cpu_on_a_mid_size_request() {
+    require_gpu();
+    let (t, n, d, n_d, blocks, m) = (8usize, 3000usize, 96usize, 150usize, 16usize, 25usize);
+    let mut rng = SplitMix(78);
+    let centers: Vec<Vec<f64>> = (0..t)
+        .map(|_| (0..d).map(|_| rng.normal()).collect())
+        .collect();
+    let mut req = Req::empty(
+        d,
+        RankParams {
+            objective: Objective::Amf,
+            batch_size: 3,
+            n_tasks: t as u32,
+            ..RankParams::default()
+        },
+    );
+    for a in 0..n {
+        req.targets.extend(
+            jitter(&mut rng, &centers[a % t], 1.0)
+                .iter()
+                .map(|&x| x as f32),
+        );
+    }
+    for a in 0..n_d {
+        req.cond.extend(
+            jitter(&mut rng, &centers[(a * 3) % t], 1.0)
+                .iter()
+                .map(|&x| x as f32),
+        );
+    }
+    for b in 0..blocks {
+        // blocks of 1 to 70 rows: Gram tiles of 32 with partial edges, one-row blocks
+        let rows: Vec<Vec<f64>> = (0..[m, 1, 70, 33][b % 4])
+            .map(|_| jitter(&mut rng, &centers[b % t], 1.0))
+            .collect();
+        req.push_block((b % t) as u32, &rows, None);
+    }
+    req.target_weights = Some((0..n).map(|_| rng.unif() as f32).collect());
+    req.target_tasks = Some((0..n).map(|a| (a % t) as u32).collect());
+    let cpu = Path {
+        tuning: Tuning {
+            space: Some(Space::Weight),
+            precision: Some(Precision::F64),
+            ..Tuning::default()
+        },
+        opts: EngineOptions::default(),
+        tol: EXACT_TOL,
+    };
+    for objective in info_objectives() {
+        req.params.objective = objective;
+        let expect = run_path(&req, &cpu);
+        let top = expect.ranking[0].score;
+        for (name, path) in gpu_paths() {
+            let label = format!(
+                "{name} {:?} {}",
+                path.tuning.gpu_cross_bytes,
+                objective.name()
+            );
+            let out = run_gpu(&req, &path, &label);
+            let tol = if path.tol == EXACT_TOL {
+                1e-9
+            } else {
+                path.tol
+            };
+            let mut worst = 0.0f64;
+            for e in &expect.ranking {
+                let got = out.ranking.iter().find(|x| x.task == e.task).unwrap();
+                let diff = (got.score - e.score).abs();
+                worst = worst.max(diff / e.score.abs().max(top * 1e-3));
+                assert!(
+                    diff <= tol * e.score.abs().max(top * 1e-3),
+                    "{label}: task {} score {} vs {}",
+                    e.task,
+                    got.score,
+                    e.score
+                );
+            }
+            println!("{label}: worst relative score difference to CPU f64 {worst:.2e}");
+            if out.picks != expect.picks {
+                let gap = (expect.ranking[0].score - expect.ranking[1].score).abs();
+                assert!(
+                    path.tol > EXACT_TOL && gap <= 2.0 * tol * top,
+                    "{label}: picks {:?} vs {:?}",
+                    out.picks,
+                    expect.picks
+                );
+            }
+            for (a, b) in out.diagnostics.iter().zip(&expect.diagnostics) {
+                assert!(
+                    (a.mean_posterior_variance - b.mean_posterior_variance).abs()
+                        <= 1e-9 * b.mean_posterior_variance.abs().max(1e-12),
+                    "{label}: diagnostics {a:?} vs {b:?}"
+                );
+            }
+        }
+    }
+}
+
+/// Ill-conditioned requests (see [`f32_stays_within_tolerance_on_ill_conditioned_requests`]):
+/// GPU f32 within 1e-4 of the CPU's f64, and TF32's error measured and printed (bounded by
+/// its tolerance), with whether the picks changed.
+#[test]
+#[ignore = "needs an NVIDIA GPU: scripts/gpu_test.sh"]
+fn gpu_precisions_on_ill_conditioned_requests() {
+    require_gpu();
+    let (t, n, d, blocks, m) = (4usize, 1500usize, 48usize, 8usize, 10usize);
+    let mut records = Vec::new();
+    for (signal, n_d) in [(3.0, 200usize), (10.0, 400), (100.0, 600)] {
+        let mut rng = SplitMix(5);
+        let centers: Vec<Vec<f64>> = (0..t)
+            .map(|_| (0..d).map(|_| signal * rng.normal()).collect())
+            .collect();
+        let mut req = Req::empty(
+            d,
+            RankParams {
+                objective: Objective::Amf,
+                noise_var: 0.01,
+                batch_size: 3,
+                n_tasks: t as u32,
+                ..RankParams::default()
+            },
+        );
+        for a in 0..n {
+            req.targets.extend(
+                jitter(&mut rng, &centers[a % t], 1.0)
+                    .iter()
+                    .map(|&x| x as f32),
+            );
+        }
+        for a in 0..n_d {
+            req.cond.extend(
+                jitter(&mut rng, &centers[a % t], 1.0)
+                    .iter()
+                    .map(|&x| x as f32),
+            );
+        }
+        for b in 0..blocks {
+            let rows: Vec<Vec<f64>> = (0..m)
+                .map(|_| jitter(&mut rng, &centers[b % t], 1.0))
+                .collect();
+            req.push_block((b % t) as u32, &rows, None);
+        }
+        for objective in [Objective::Amf, Objective::Vtl] {
+            req.params.objective = objective;
+            let reference = run_path(&req, &Path::forced(Space::Weight, Precision::F64, 2));
+            let top = reference.ranking[0].score;
+            for (name, path) in gpu_paths()
+                .into_iter()
+                .filter(|(_, p)| p.tuning.gpu_cross_bytes.is_none())
+            {
+                let out = run_gpu(&req, &path, name);
+                let mut worst = 0.0f64;
+                for e in &reference.ranking {
+                    let got = out.ranking.iter().find(|x| x.task == e.task).unwrap();
+                    worst =
+                        worst.max((got.score - e.score).abs() / e.score.abs().max(top * F32_TOL));
+                }
+                let same_picks = out.picks == reference.picks;
+                println!(
+                    "signal {signal} n_D {n_d} {} {name}: worst relative score difference to CPU f64 {worst:.2e}, same picks {same_picks}",
+                    objective.name()
+                );
+                records.push(format!(
+                    "{{\"signal\": {signal}, \"n_conditioning\": {n_d}, \"objective\": \"{}\", \"path\": \"{name}\", \"worst_relative_score_error\": {worst:e}, \"same_picks\": {same_picks}}}",
+                    objective.name()
+                ));
+                assert!(worst <= path.tol, "{name} signal {signal}: {worst:e}");
+                if !same_picks {
+                    let gap = (reference.ranking[0].score - reference.ranking[1].score).abs();
+                    assert!(
+                        gap <= 2.0 * path.tol * top,
+                        "{name}: picks {:?} vs {:?}",
+                        out.picks,
+                        reference.picks
+                    );
+                }
+            }
+        }
+    }
+    if let Some(dir) = std::env::var_os("AMF_GPU_RESULTS") {
+        let path = std::path::Path::new(&dir).join("gpu_precision_ill_conditioned.json");
+        std::fs::write(&path, format!("[\n{}\n]\n", records.join(",\n"))).unwrap();
+    }
+}
+
+/// A request larger than the configured GPU memory budget is ranked on the CPU, with the
+/// same answer as the CPU path and `device_fallback = memory`.
+#[test]
+#[ignore = "needs an NVIDIA GPU: scripts/gpu_test.sh"]
+fn gpu_requests_over_the_memory_budget_fall_back_to_the_cpu() {
+    require_gpu();
+    let mut rng = SplitMix(91);
+    let d = 256;
+    let mut req = random_request(&mut rng, d, 300, Objective::Amf, true, 2);
+    // ~40 MB of targets against a 64 MiB budget with everything else
+    let t = req.targets.clone();
+    while req.targets.len() < 40_000 * d {
+        req.targets.extend(&t);
+    }
+    req.target_weights = None;
+    req.target_tasks = None;
+    let mut opts = gpu_options(GpuPrecision::F32);
+    opts.gpu.memory_budget_bytes = 64 << 20;
+    let out = rank(&req.view(), &opts).unwrap();
+    assert_eq!(out.device.device, ComputeDevice::Cpu);
+    assert_eq!(out.device.fallback, DeviceFallback::Memory);
+    let cpu = rank(&req.view(), &EngineOptions::default()).unwrap();
+    assert_eq!((out.ranking, out.picks), (cpu.ranking, cpu.picks));
+}
+
+/// `device = "auto"`: on a machine without a usable GPU (CI) the CPU computes the ranking, with
+/// exactly the CPU's answer and `device_fallback = no_gpu`; on a GPU machine the GPU computes
+/// it, within the f32 tolerance of the CPU.
+#[test]
+fn auto_device_without_a_gpu_is_the_cpu_path_with_identical_answers() {
+    let mut rng = SplitMix(93);
+    let mut auto = EngineOptions::default();
+    auto.gpu.device = Device::Auto;
+    auto.gpu.min_flops = 0.0;
+    let have_gpu = backend::init(&auto.gpu).unwrap().is_some();
+    for objective in info_objectives() {
+        let req = random_request(&mut rng, 40, 50, objective, true, 3);
+        let cpu = rank(&req.view(), &EngineOptions::default()).unwrap();
+        let out = rank(&req.view(), &auto).unwrap();
+        assert_eq!(cpu.device.device, ComputeDevice::Cpu);
+        assert_eq!(cpu.device.fallback, DeviceFallback::None);
+        if have_gpu {
+            assert_eq!(out.device.device, ComputeDevice::Cuda);
+            check_outcome(&req, "auto on a GPU", &Path::default_path(), out);
+        } else {
+            assert_eq!(
+                (out.device.device, out.device.fallback),
+                (ComputeDevice::Cpu, DeviceFallback::NoGpu)
+            );
+            assert_eq!(out.ranking, cpu.ranking);
+            assert_eq!(out.picks, cpu.picks);
+            assert_eq!(out.diagnostics.len(), cpu.diagnostics.len());
+            for (a, b) in out.diagnostics.iter().zip(&cpu.diagnostics) {
+                assert_eq!(a.n_targets, b.n_targets);
+                assert!(
+                    a.mean_posterior_variance == b.mean_posterior_variance
+                        || (a.mean_posterior_variance.is_nan()
+                            && b.mean_posterior_variance.is_nan())
+                );
+            }
+        }
+        // Small requests stay on the CPU under `auto` whatever the machine.
+        auto.gpu.min_flops = 1e30;
+        let small = rank(&req.view(), &auto).unwrap();
+        assert_eq!(small.device.device, ComputeDevice::Cpu);
+        assert_eq!(small.device.fallback, DeviceFallback::SmallRequest);
+        auto.gpu.min_flops = 0.0;
+    }
+}
+
+/// `device = "cuda"` without a usable GPU: initialising it is an error that says why (the
+/// service and the offline CLI refuse to start with it), and a ranking asked of the engine
+/// directly falls back to the CPU with the CPU's answer and `device_fallback = no_gpu`.
+#[test]
+fn cuda_device_without_a_gpu_is_a_clear_error_and_rankings_fall_back() {
+    let cuda = gpu_options(GpuPrecision::F32);
+    match backend::init(&cuda.gpu) {
+        Ok(Some(_)) => {
+            // A GPU machine: the GPU ranks (the gpu_* tests check what it computes).
+            let req = random_request(&mut SplitMix(94), 17, 5, Objective::Amf, true, 2);
+            assert_eq!(
+                rank(&req.view(), &cuda).unwrap().device.device,
+                ComputeDevice::Cuda
+            );
+        }
+        Ok(None) => panic!("device = cuda must initialise a GPU or fail"),
+        Err(e) => {
+            let message = e.to_string();
+            assert!(message.contains("no usable CUDA GPU"), "{message}");
+            let req = random_request(&mut SplitMix(94), 17, 5, Objective::Amf, true, 2);
+            let out = rank(&req.view(), &cuda).unwrap();
+            let cpu = rank(&req.view(), &EngineOptions::default()).unwrap();
+            assert_eq!(
+                (out.device.device, out.device.fallback),
+                (ComputeDevice::Cpu, DeviceFallback::NoGpu)
+            );
+            assert_eq!((out.ranking, out.picks), (cpu.ranking, cpu.picks));
+        }
     }
 }

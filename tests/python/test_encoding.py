@@ -200,11 +200,12 @@ def _with_sections(header, arrays):
         entry = header.sections[i]
         entry.field = field
         entry.dtype = {"u": wire.DType.U32, "f": wire.DType.F64}[array.dtype.kind]
-        entry.ndim = 1
-        entry.shape[0] = array.size
+        entry.ndim = array.ndim
+        for k, extent in enumerate(array.shape):
+            entry.shape[k] = extent
         entry.offset = offset
         entry.nbytes = array.nbytes
-        raw[offset : offset + array.nbytes] = array.view(np.uint8)
+        raw[offset : offset + array.nbytes] = array.reshape(-1).view(np.uint8)
     header.n_sections = len(layout)
     header.payload_bytes = end
     return buffer
@@ -218,6 +219,9 @@ def _good_arrays():
         wire.Field.DIAG_MEAN_VARIANCE: np.array([0.1, np.nan, 0.3], dtype="<f8"),
         wire.Field.DIAG_EFFECTIVE_SAMPLE_SIZE: np.full(3, np.nan, dtype="<f8"),
         wire.Field.DIAG_TARGET_COUNT: np.array([4, 0, 2], dtype="<u4"),
+        wire.Field.COMPUTE_DEVICE: np.array(wire.ComputeDevice.CUDA, dtype="<u4"),
+        wire.Field.CROSS_PRECISION: np.array(wire.CrossPrecision.TF32, dtype="<u4"),
+        wire.Field.DEVICE_FALLBACK: np.array(wire.DeviceFallback.NONE, dtype="<u4"),
     }
 
 
@@ -230,6 +234,11 @@ def test_decode_good_response():
     assert ranking.ranking == [(2, 0.5), (0, 0.25)] and ranking.best == 2
     assert ranking.picks.tolist() == [2] and ranking.request_id == 42
     assert ranking.diagnostics.n_targets.tolist() == [4, 0, 2]
+    assert (ranking.device, ranking.cross_precision, ranking.device_fallback) == (
+        "cuda",
+        "tf32",
+        "none",
+    )
     assert ranking.timings == {
         "decode": 1e-6,
         "compute": 2e-3,
@@ -242,6 +251,8 @@ def test_decode_good_response():
     assert ranking.to_dict()["diagnostics"][1]["mean_posterior_variance"] is None
     again = amf_selector.Ranking.from_dict(ranking.to_dict())
     assert again.ranking == ranking.ranking
+    assert (again.device, again.cross_precision) == ("cuda", "tf32")
+    assert "device: cuda (tf32 cross products)" in ranking.summary()
 
 
 def test_rejection_names_code_field_and_message():
@@ -257,13 +268,28 @@ def test_rejection_names_code_field_and_message():
 
 @pytest.mark.parametrize(
     "corrupt",
-    ["magic", "request_id", "bounds", "available", "duplicate", "missing", "dtype", "n_sections"],
+    [
+        "magic",
+        "request_id",
+        "bounds",
+        "available",
+        "duplicate",
+        "missing",
+        "dtype",
+        "n_sections",
+        "no_device",
+        "device_code",
+    ],
 )
 def test_malformed_responses_raise_protocol_error(corrupt):
     header = _response(request_id=5)
     arrays = _good_arrays()
     if corrupt == "missing":
         del arrays[wire.Field.PICKS]
+    elif corrupt == "no_device":
+        del arrays[wire.Field.COMPUTE_DEVICE]
+    elif corrupt == "device_code":
+        arrays[wire.Field.DEVICE_FALLBACK] = np.array(9, dtype="<u4")
     buffer = _with_sections(header, arrays)
     available = ctypes.sizeof(buffer)
     if corrupt == "magic":

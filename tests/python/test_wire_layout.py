@@ -79,6 +79,9 @@ def test_no_unmirrored_struct(layout):
         ("objectives", wire.Objective),
         ("kinds", wire.Kind),
         ("modes", wire.Mode),
+        ("compute_devices", wire.ComputeDevice),
+        ("cross_precisions", wire.CrossPrecision),
+        ("device_fallbacks", wire.DeviceFallback),
         ("kernels", wire.Kernel),
     ],
 )
@@ -111,6 +114,9 @@ def test_constants_match_rust(layout):
         "objectives",
         "kinds",
         "modes",
+        "compute_devices",
+        "cross_precisions",
+        "device_fallbacks",
         "kernels",
         "services",
     }
@@ -132,6 +138,9 @@ def test_request_section_contract_uses_known_codes():
         "diag_mean_variance",
         "diag_effective_sample_size",
         "diag_target_count",
+        "compute_device",
+        "cross_precision",
+        "device_fallback",
     ]
 
 

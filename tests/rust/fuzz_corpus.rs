@@ -14,7 +14,8 @@ use std::path::Path;
 
 use amf_bridge::error::WireError;
 use amf_bridge::outcome::{
-    Answer, ComputeMode, RankOutcome, RankedTask, SamplingSummary, TaskDiagnostics, Timings,
+    Answer, ComputeDevice, ComputeMode, CrossPrecision, DeviceFallback, DeviceReport, RankOutcome,
+    RankedTask, SamplingSummary, TaskDiagnostics, Timings,
 };
 use amf_bridge::request::{
     encode_session_append, encode_session_close, SessionKappa, SessionOpenRequest,
@@ -113,6 +114,7 @@ fn answers() -> Vec<(String, ResponseHeader, Vec<u64>)> {
             compute_us: 2.0,
             encode_us: 0.5,
         },
+        device: DeviceReport::default(),
     };
     let mut out = Vec::new();
     for (name, answer) in [
@@ -138,6 +140,28 @@ fn answers() -> Vec<(String, ResponseHeader, Vec<u64>)> {
                     top_pick_confidence: 0.97,
                 }),
                 ..outcome(4, vec![1, 3])
+            }),
+        ),
+        (
+            "gpu",
+            Answer::from(RankOutcome {
+                device: DeviceReport {
+                    device: ComputeDevice::Cuda,
+                    precision: CrossPrecision::Tf32,
+                    fallback: DeviceFallback::None,
+                },
+                ..outcome(6, vec![5, 0])
+            }),
+        ),
+        (
+            "gpu-fallback",
+            Answer::from(RankOutcome {
+                device: DeviceReport {
+                    device: ComputeDevice::Cpu,
+                    precision: CrossPrecision::F32,
+                    fallback: DeviceFallback::Memory,
+                },
+                ..outcome(2, vec![1])
             }),
         ),
     ] {

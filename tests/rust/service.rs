@@ -191,3 +191,61 @@ fn a_sigterm_followed_by_sigcont_while_stopped_still_stops_the_selector() {
         .expect("selector missed the SIGTERM");
     assert!(status.success(), "exit status {status:?}");
 }
+
+/// `engine.device`: "cuda" on a machine without a usable GPU stops the service at start-up with
+/// an error naming the setting and the reason; "auto" serves, with every answer computed and
+/// reported on the CPU (`device_fallback` = no_gpu for rankings with cross products) and equal
+/// to a CPU-only selector's. On a GPU machine (AMF_EXPECT_CUDA set) "cuda" serves instead.
+#[test]
+fn the_engine_device_setting_is_honoured_and_reported() {
+    use amf_bridge::outcome::{ComputeDevice, DeviceFallback};
+    let expect_gpu = std::env::var_os("AMF_EXPECT_CUDA").is_some();
+    let mut cuda = Selector::spawn(&unique("cuda"), Some("[engine]\ndevice = \"cuda\"\n"), &[]);
+    if expect_gpu {
+        cuda.proc.expect_line("ready", Duration::from_secs(60));
+        let mut client = Client::connect(&cuda.instance, options()).unwrap();
+        let served = client.rank(&request(5, Objective::Amf)).unwrap();
+        assert_eq!(served.device.device, ComputeDevice::Cuda);
+    } else {
+        let status = cuda
+            .proc
+            .wait_exit(Duration::from_secs(30))
+            .expect("a cuda selector without a GPU must exit");
+        assert_eq!(status.code(), Some(2), "{}", cuda.proc.stderr());
+        let stderr = support::strip_ansi(&cuda.proc.stderr());
+        assert!(
+            stderr.contains("engine.device = \"cuda\"") && stderr.contains("no usable CUDA GPU"),
+            "{stderr}"
+        );
+    }
+    let auto = start_with(
+        &unique("auto"),
+        "[engine]\ndevice = \"auto\"\ngpu_min_gflop = 0\n",
+    );
+    let mut client = Client::connect(&auto.instance, options()).unwrap();
+    for (seed, objective) in Objective::ALL.iter().enumerate() {
+        let request = request(seed as u64, *objective);
+        let served = client.rank(&request).unwrap();
+        if expect_gpu {
+            continue; // the GPU's answers are checked against the reference elsewhere
+        }
+        let local = in_process(&request);
+        assert_eq!(served.ranking, local.ranking, "{objective:?}");
+        assert_eq!(served.picks, local.picks, "{objective:?}");
+        assert_eq!(served.device.device, ComputeDevice::Cpu);
+        let expected = match objective {
+            Objective::Uniform | Objective::Rebalance => DeviceFallback::Unsupported,
+            _ if local.device.precision == amf_bridge::outcome::CrossPrecision::None
+                && *objective != Objective::Uncertainty =>
+            {
+                DeviceFallback::Unsupported
+            }
+            _ => DeviceFallback::NoGpu,
+        };
+        assert_eq!(served.device.fallback, expected, "{objective:?}");
+    }
+}
+
+fn start_with(instance: &str, config: &str) -> Selector {
+    Selector::start(instance, Some(config), &[])
+}

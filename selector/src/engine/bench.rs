@@ -21,6 +21,8 @@ pub struct Data {
     candidates: Vec<f32>,
     candidate_block: Vec<u32>,
     block_task: Vec<u32>,
+    target_tasks: Vec<u32>,
+    tasks: usize,
 }
 
 impl Data {
@@ -47,7 +49,52 @@ impl Data {
             candidates: gen(r),
             candidate_block: (0..r).map(|i| (i / block_rows) as u32).collect(),
             block_task: (0..blocks as u32).collect(),
+            target_tasks: Vec::new(),
+            tasks: blocks,
         }
+    }
+
+    /// The data as one of the README's workloads (W1, W2): block b is task b mod `tasks`,
+    /// target row a has task a mod `tasks`.
+    pub fn with_tasks(mut self, tasks: usize) -> Self {
+        let tasks = tasks.max(1);
+        self.block_task = (0..self.block_task.len())
+            .map(|b| (b % tasks) as u32)
+            .collect();
+        self.target_tasks = (0..self.targets.len() / self.dim.max(1))
+            .map(|a| (a % tasks) as u32)
+            .collect();
+        self.tasks = tasks;
+        self
+    }
+
+    /// The target, conditioning and candidate rows as bytes (for registering them).
+    pub fn row_bytes(&self) -> [&[u8]; 3] {
+        [
+            bytemuck::cast_slice(&self.targets),
+            bytemuck::cast_slice(&self.conditioning),
+            bytemuck::cast_slice(&self.candidates),
+        ]
+    }
+
+    /// Bytes of the request's arrays.
+    pub fn bytes(&self) -> usize {
+        4 * (self.targets.len()
+            + self.conditioning.len()
+            + self.candidates.len()
+            + self.candidate_block.len()
+            + self.block_task.len()
+            + self.target_tasks.len())
+    }
+
+    /// The `amf` ranking of a workload ([`Data::with_tasks`]) with batch size `batch`, its
+    /// target tasks given (for the diagnostics).
+    pub fn workload_view(&self, batch: u32) -> RankRequestView<'_> {
+        let mut view = self.view();
+        view.params.batch_size = batch;
+        view.params.n_tasks = self.tasks as u32;
+        view.target_tasks = Some(&self.target_tasks);
+        view
     }
 
     /// The `amf` request over this data (B = 2).

@@ -9,8 +9,9 @@
 use amf_bridge::outcome::RankedTask;
 use amf_bridge::view::Objective;
 
+use super::cross::TaskSplit;
 use super::error::EngineError;
-use super::gains::{self, GainEvaluator};
+use super::gains::{self, GainEvaluator, StepGains};
 use super::posterior::Posterior;
 use super::problem::Problem;
 use super::profile::Profile;
@@ -25,14 +26,83 @@ pub(crate) struct Selection {
     pub target_variances: Option<Vec<f64>>,
 }
 
+/// What the greedy loop needs of a device: each step's block gains, and the conditioning on a
+/// pick. The CPU ([`CpuSteps`]) and the GPU backend (`backend::gpu`) compute the same
+/// quantities; the loop, the scores and the picks are shared.
+pub(crate) trait Steps {
+    /// gain_b of every block at the current posterior; with `split`, also each target's
+    /// contribution to each task score.
+    fn evaluate(
+        &mut self,
+        split: Option<&TaskSplit>,
+        profile: &mut Profile,
+    ) -> Result<StepGains, EngineError>;
+
+    /// Conditions the posterior on the rows of block `b` (a pick).
+    fn observe_pick(&mut self, b: usize, profile: &mut Profile) -> Result<(), EngineError>;
+}
+
+/// The CPU's greedy steps: the gain evaluator and the posterior it conditions.
+pub(crate) struct CpuSteps<'p, 'a> {
+    evaluator: GainEvaluator<'p, 'a>,
+    post: Posterior,
+}
+
+impl Steps for CpuSteps<'_, '_> {
+    fn evaluate(
+        &mut self,
+        split: Option<&TaskSplit>,
+        profile: &mut Profile,
+    ) -> Result<StepGains, EngineError> {
+        self.evaluator.evaluate(&self.post, split, profile)
+    }
+
+    fn observe_pick(&mut self, b: usize, profile: &mut Profile) -> Result<(), EngineError> {
+        self.evaluator.observe_pick(&mut self.post, b, profile)
+    }
+}
+
 /// Greedy batch for `amf`, `vtl` or `uncertainty`, starting from `post` (the posterior given the
 /// request's conditioning rows). With `sample` (p's targets are that sample), the first step
 /// also estimates the scores' standard errors into `profile.sampling`.
 pub(crate) fn greedy(
     p: &Problem<'_>,
     objective: Objective,
-    mut post: Posterior,
+    post: Posterior,
     want_target_variances: bool,
+    sample: Option<&Sample>,
+    profile: &mut Profile,
+) -> Result<Selection, EngineError> {
+    if p.ranked_tasks().is_empty() {
+        let target_variances = if want_target_variances {
+            Some(gains::initial_variances(p, &post, profile)?)
+        } else {
+            None
+        };
+        return Ok(Selection {
+            ranking: Vec::new(),
+            picks: Vec::new(),
+            target_variances,
+        });
+    }
+    let evaluator = GainEvaluator::new(p, objective, &post, profile)?;
+    let target_variances = if want_target_variances {
+        Some(match evaluator.variances() {
+            Some(v) => v.to_vec(),
+            None => gains::initial_variances(p, &post, profile)?,
+        })
+    } else {
+        None
+    };
+    let mut steps = CpuSteps { evaluator, post };
+    run(p, &mut steps, target_variances, sample, profile)
+}
+
+/// The greedy loop over `steps` (at least one ranked task): score, pick, condition, repeat.
+pub(crate) fn run(
+    p: &Problem<'_>,
+    steps: &mut dyn Steps,
+    target_variances: Option<Vec<f64>>,
     sample: Option<&Sample>,
     profile: &mut Profile,
 ) -> Result<Selection, EngineError> {
@@ -40,26 +110,13 @@ pub(crate) fn greedy(
     let mut selection = Selection {
         ranking: Vec::new(),
         picks: Vec::with_capacity(batch),
-        target_variances: None,
+        target_variances,
     };
-    if p.ranked_tasks().is_empty() {
-        if want_target_variances {
-            selection.target_variances = Some(gains::initial_variances(p, &post, profile)?);
-        }
-        return Ok(selection);
-    }
-    let mut evaluator = GainEvaluator::new(p, objective, &post, profile)?;
-    if want_target_variances {
-        selection.target_variances = Some(match evaluator.variances() {
-            Some(v) => v.to_vec(),
-            None => gains::initial_variances(p, &post, profile)?,
-        });
-    }
     let split = sample.map(|_| scores::task_split(p));
     // At least one scoring step, so that a request for zero picks still gets its ranking.
     for step in 0..batch.max(1) {
         let started = std::time::Instant::now();
-        let out = evaluator.evaluate(&post, split.as_ref().filter(|_| step == 0), profile)?;
+        let out = steps.evaluate(split.as_ref().filter(|_| step == 0), profile)?;
         profile.steps += 1;
         let task_scores = scores::task_scores(p, &out.gains);
         let Some(pick) = scores::best(&task_scores) else {
@@ -92,7 +149,7 @@ pub(crate) fn greedy(
         selection.picks.push(pick);
         if step + 1 < batch {
             if let Some(b) = p.pick_block(pick) {
-                evaluator.observe_pick(&mut post, b, profile)?;
+                steps.observe_pick(b, profile)?;
             }
         }
         tracing::debug!(

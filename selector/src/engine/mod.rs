@@ -12,7 +12,10 @@
 //!
 //! Modules, one job each:
 //! - `options`: [`EngineOptions`], how the engine may use the machine (threads, exact
-//!   budget);
+//!   budget, GPU);
+//! - `backend`: where the greedy steps' dense products run, the CPU or a GPU
+//!   (`backend::gpu`, through the audited `crate::cuda` boundary), and the fallback between
+//!   them;
 //! - `problem`: the request prepared for computation (block ranges, ω, scale, parallelism,
 //!   plan);
 //! - `plan`: cost model (weight vs function space), precision, panels; [`Tuning`];
@@ -36,6 +39,7 @@
 //! - `profile`: per-phase time and flops ([`Profile`]);
 //! - `bench`: hidden hooks for the criterion micro-benchmarks (not a stable API).
 
+pub mod backend;
 #[doc(hidden)]
 pub mod bench;
 mod candidates;
@@ -68,7 +72,7 @@ use amf_bridge::outcome::{ComputeMode, RankOutcome, RankedTask, SamplingSummary,
 use amf_bridge::view::{MatrixView, Objective, RankRequestView};
 
 pub use error::{EngineError, EngineErrorKind};
-pub use options::EngineOptions;
+pub use options::{Device, EngineOptions, GpuOptions, GpuPrecision};
 pub use plan::{Precision, Tuning};
 pub use posterior::Space;
 pub use profile::{PhaseStat, Phases, Profile, SamplingReport, TaskEstimate};
@@ -141,17 +145,36 @@ fn rank_from(
     let want_variances = req.target_tasks.is_some();
     let objective = req.params.objective;
 
-    let selection = match objective {
+    let gpu_configured = opts.gpu.device != Device::Cpu;
+    let (selection, device) = match objective {
         Objective::Amf | Objective::Vtl | Objective::Uncertainty => {
-            let post = conditioned_posterior(&p, session, &mut profile)?;
             let per_target =
                 objective == Objective::Amf || (objective == Objective::Vtl && !p.vtl_moment);
-            match sampling::sample_size(&p, tuning.exact_budget_flops, per_target) {
-                None if single::applies(&p, objective) => {
-                    single::greedy(&p, post, want_variances, &mut profile)?
+            let draws = sampling::sample_size(&p, tuning.exact_budget_flops, per_target);
+            let one_row = draws.is_none() && single::applies(&p, objective);
+            match backend::try_gpu(
+                &p,
+                objective,
+                session,
+                want_variances,
+                draws.is_some() || one_row,
+                &opts.gpu,
+                &mut profile,
+            ) {
+                backend::Attempt::Done(selection, report) => (selection, report),
+                backend::Attempt::Cpu(fallback) => {
+                    let post = conditioned_posterior(&p, session, &mut profile)?;
+                    let selection = match draws {
+                        None if one_row => single::greedy(&p, post, want_variances, &mut profile)?,
+                        None => {
+                            greedy::greedy(&p, objective, post, want_variances, None, &mut profile)?
+                        }
+                        Some(draws) => {
+                            sampled(&p, objective, post, want_variances, draws, &mut profile)?
+                        }
+                    };
+                    (selection, backend::cpu_report(&p, objective, fallback))
                 }
-                None => greedy::greedy(&p, objective, post, want_variances, None, &mut profile)?,
-                Some(draws) => sampled(&p, objective, post, want_variances, draws, &mut profile)?,
             }
         }
         Objective::Uniform | Objective::Rebalance => {
@@ -164,9 +187,15 @@ fn rank_from(
                 let post = conditioned_posterior(&p, session, &mut profile)?;
                 s.target_variances = Some(gains::initial_variances(&p, &post, &mut profile)?);
             }
-            s
+            let fallback = if gpu_configured {
+                amf_bridge::outcome::DeviceFallback::Unsupported
+            } else {
+                amf_bridge::outcome::DeviceFallback::None
+            };
+            (s, backend::cpu_report(&p, objective, fallback))
         }
     };
+    profile.device = device;
     let diagnostics = diagnostics::task_diagnostics(
         req.params.n_tasks as usize,
         req.target_tasks,
@@ -192,6 +221,7 @@ fn rank_from(
             compute_us: profile.total_seconds * 1e6,
             ..Timings::default()
         },
+        device,
     };
     Ok((outcome, profile))
 }

@@ -56,6 +56,10 @@ pub struct Tuning {
     /// [`super::profile::SamplingReport`]. The service sets it from `engine.exact_budget_gflop`
     /// through [`super::options::EngineOptions`].
     pub exact_budget_flops: Option<f64>,
+    /// GPU only: device memory for one chunk of the cross products E (targets × candidate
+    /// columns); `None` takes what the memory budget leaves (up to 1 GiB). Small values make
+    /// small requests use several target chunks and candidate panels (tests).
+    pub gpu_cross_bytes: Option<usize>,
 }
 
 impl Default for Tuning {
@@ -68,6 +72,7 @@ impl Default for Tuning {
             target_chunk: 256,
             transform_columns: 128,
             exact_budget_flops: None,
+            gpu_cross_bytes: None,
         }
     }
 }

@@ -50,13 +50,19 @@ pub struct Phases {
     pub posterior_update: PhaseStat,
     /// `vtl` only, when it uses the target second moment: G = Σω φφᵀ and G·Ŵ.
     pub moment: PhaseStat,
+    /// GPU only: the request's rows copied to the device (on the copy stream, overlapping
+    /// the conditioning and the first target variances).
+    pub host_to_device: PhaseStat,
 }
 
 /// A ranking's profile.
 #[derive(Debug, Clone, Default, PartialEq, serde::Serialize)]
 pub struct Profile {
-    /// Representation chosen (or forced).
+    /// Representation chosen (or forced); `None` on the GPU, which holds the covariance
+    /// P⁻¹ explicitly (see `backend::gpu`).
     pub space: Option<Space>,
+    /// Where the dense products ran, in which precision, and why not on a configured GPU.
+    pub device: amf_bridge::outcome::DeviceReport,
     /// Precision of the cross products.
     pub precision: Option<Precision>,
     /// Candidate panels per step.

@@ -39,8 +39,14 @@ pub const SHM: &str = "/dev/shm";
 /// Prefix of the lines children print for their parent.
 pub const TAG: &str = "AMF ";
 
+/// The selector binary: `$AMF_SELECTOR_BIN` (a bundle on a machine without the build tree,
+/// see scripts/gpu_bundle.sh), else the one cargo built for these tests.
 pub fn selector_bin() -> &'static str {
-    env!("CARGO_BIN_EXE_amf-selector")
+    static BIN: std::sync::OnceLock<String> = std::sync::OnceLock::new();
+    BIN.get_or_init(|| {
+        std::env::var("AMF_SELECTOR_BIN")
+            .unwrap_or_else(|_| env!("CARGO_BIN_EXE_amf-selector").to_string())
+    })
 }
 
 pub fn unique(name: &str) -> String {

@@ -61,6 +61,11 @@ impl FunctionSpace {
         self.rows.ncols()
     }
 
+    /// L_K with K = Ψ_OΨ_Oᵀ + ρ²I = L_K L_Kᵀ (n × n, lower triangle valid).
+    pub(crate) fn factor(&self) -> &ColMat {
+        &self.factor
+    }
+
     pub(crate) fn bytes(&self) -> usize {
         self.rows.bytes() + self.factor.bytes()
     }

@@ -52,6 +52,11 @@ impl WeightSpace {
         self.factor.as_ref().map_or(0, ColMat::bytes)
     }
 
+    /// L with P = L Lᵀ (lower triangle valid), `None` while nothing is observed.
+    pub(crate) fn factor(&self) -> Option<&ColMat> {
+        self.factor.as_ref()
+    }
+
     /// Conditions on `m` feature columns, which `load(range, buf)` writes (scaled) into the
     /// leading columns of `buf`, a chunk at a time: the staging buffer stays d × 256 whatever
     /// the number of rows.

@@ -1,0 +1,64 @@
+#!/usr/bin/env bash
+# The GPU backend's tests and figures on a machine with an NVIDIA GPU (CUDA 13 driver), run
+# from a bundle made by scripts/gpu_bundle.sh (no Rust toolchain needed) or from a built
+# checkout (bin/ absent: uses target/release and cargo's test executables).
+#
+#   bash scripts/gpu_test.sh [quick|full]     # results in $AMF_GPU_RESULTS (default benches/results)
+#
+# quick: the GPU tests against the f64 reference (Rust and through the service) and W1 once;
+# full: also W2, the TF32 selector and more repeats (the README's GPU table).
+set -uo pipefail
+cd "$(dirname "$0")/.."
+mode=${1:-full}
+results=${AMF_GPU_RESULTS:-benches/results}
+mkdir -p "$results"
+log() { echo "==> $*"; }
+failures=0
+step() { # name, command...
+  local name=$1; shift
+  log "$name"
+  if ! "$@"; then echo "FAILED: $name"; failures=$((failures + 1)); fi
+}
+
+# The CUDA 13 libraries of the pip nvidia-* packages, and the driver's libcuda.
+py=${PYTHON:-python3}
+site=$("$py" -c 'import site; print(site.getsitepackages()[0])')
+libdirs=$(find "$site/nvidia" -name 'lib*.so*' \( -name 'libcublas*' -o -name 'libcusolver*' \
+  -o -name 'libnvrtc*' -o -name 'libcusparse*' -o -name 'libnvJitLink*' \) -printf '%h\n' 2>/dev/null | sort -u | tr '\n' ':')
+export LD_LIBRARY_PATH="${libdirs}${LD_LIBRARY_PATH:-}"
+export AMF_EXPECT_CUDA=1 AMF_GPU_RESULTS="$results" RUST_BACKTRACE=1
+nvidia-smi --query-gpu=name,memory.total,driver_version,clocks.sm,clocks.max.sm --format=csv || true
+df -h /dev/shm || true
+echo "LD_LIBRARY_PATH=$LD_LIBRARY_PATH"
+
+if [ -d bin ]; then
+  sel=bin/amf-selector bench=bin/gpu_bench
+  t_lib=bin/test-lib t_ref=bin/test-engine_reference t_service=bin/test-service
+  if [ -d wheels ] && ! "$py" -c 'import iceoryx2' 2>/dev/null; then
+    "$py" -m pip install -q --no-index --no-deps --target /tmp/amf-site wheels/*.whl
+    export PYTHONPATH="/tmp/amf-site:${PYTHONPATH:-}"
+  fi
+else
+  cargo build --release -p amf-selector --bin amf-selector --example gpu_bench --quiet
+  sel=target/release/amf-selector bench=target/release/examples/gpu_bench
+  exe() { cargo test --release -p amf-selector "$@" --no-run --message-format=json 2>/dev/null |
+    "$py" -c 'import json,sys; print([m["executable"] for m in map(json.loads, sys.stdin) if m.get("executable") and m["profile"]["test"]][-1])'; }
+  t_lib=$(exe --lib) t_ref=$(exe --test engine_reference) t_service=$(exe --test service)
+fi
+export PYTHONPATH="$PWD/python:${PYTHONPATH:-}" AMF_SELECTOR_BIN="$PWD/$sel"
+
+step "unit: CUDA boundary (kernels compile, GPU initialises)" "$t_lib" cuda:: --test-threads 1
+step "engine vs f64 reference on the GPU" "$t_ref" --ignored gpu_ --test-threads 1 --nocapture
+step "engine: device auto/cuda" "$t_ref" device --test-threads 1
+step "service: engine.device honoured" env AMF_SELECTOR_BIN="$PWD/$sel" "$t_service" the_engine_device_setting --test-threads 1
+step "service vs Python reference on the GPU" "$py" -m pytest -q -p no:cacheprovider tests/python/test_gpu.py
+if [ "$mode" = quick ]; then
+  step "W1 engine (GPU and CPU)" "$bench" --workloads w1 --repeats 3 --cpu-threads 16 --cpu-repeats 1 --out "$results/gpu_engine_quick.json"
+  step "W1 end to end through the service" "$py" benches/gpu_e2e.py --workload w1 --repeats 3 --cpu-repeats 1 --binary "$sel" --out "$results/gpu_e2e_w1_quick.json"
+else
+  step "W1 and W2 engine (GPU f32/TF32, CPU 16 and 2 threads)" "$bench" --workloads w1,w2 --repeats 5 --cpu-threads 16,2 --cpu-repeats 2 --out "$results/gpu_engine.json"
+  step "W1 end to end through the service" "$py" benches/gpu_e2e.py --workload w1 --repeats 5 --tf32 --binary "$sel" --out "$results/gpu_e2e_w1.json"
+  step "W2 end to end through the service" "$py" benches/gpu_e2e.py --workload w2 --repeats 3 --cpu-repeats 1 --tf32 --binary "$sel" --out "$results/gpu_e2e_w2.json"
+fi
+echo "gpu_test.sh: $failures step(s) failed"
+exit "$failures"
