@@ -3,10 +3,11 @@
 # from a bundle made by scripts/gpu_bundle.sh (no Rust toolchain needed) or from a built
 # checkout (bin/ absent: uses target/release and cargo's test executables).
 #
-#   bash scripts/gpu_test.sh [quick|full]     # results in $AMF_GPU_RESULTS (default benches/results)
+#   bash scripts/gpu_test.sh [smoke|quick|full]   # results in $AMF_GPU_RESULTS (default benches/results)
 #
-# quick: the GPU tests against the f64 reference (Rust and through the service) and W1 once;
-# full: also W2, the TF32 selector and more repeats (the README's GPU table).
+# smoke (~2 min): the engine's GPU paths against the f64 reference, W1 on the GPU alone;
+# quick: every GPU test (Rust and through the service) and W1 on the GPU and 16 CPU cores;
+# full (default, ~6-8 min): also W2, the TF32 selector and more repeats (the README's GPU table).
 set -uo pipefail
 cd "$(dirname "$0")/.."
 mode=${1:-full}
@@ -14,10 +15,12 @@ results=${AMF_GPU_RESULTS:-benches/results}
 mkdir -p "$results"
 log() { echo "==> $*"; }
 failures=0
-step() { # name, command...
-  local name=$1; shift
-  log "$name"
-  if ! "$@"; then echo "FAILED: $name"; failures=$((failures + 1)); fi
+step() { # name, time limit in seconds, command...
+  local name=$1 limit=$2; shift 2
+  log "$name (at most ${limit} s)"
+  local started=$SECONDS
+  if ! timeout "$limit" "$@"; then echo "FAILED: $name"; failures=$((failures + 1)); fi
+  echo "    ($((SECONDS - started)) s)"
 }
 
 # The CUDA 13 libraries of the pip nvidia-* packages, and the driver's libcuda.
@@ -47,18 +50,27 @@ else
 fi
 export PYTHONPATH="$PWD/python:${PYTHONPATH:-}" AMF_SELECTOR_BIN="$PWD/$sel"
 
-step "unit: CUDA boundary (kernels compile, GPU initialises)" "$t_lib" cuda:: --test-threads 1
-step "engine vs f64 reference on the GPU" "$t_ref" --ignored gpu_ --test-threads 1 --nocapture
-step "engine: device auto/cuda" "$t_ref" device --test-threads 1
-step "service: engine.device honoured" env AMF_SELECTOR_BIN="$PWD/$sel" "$t_service" the_engine_device_setting --test-threads 1
-step "service vs Python reference on the GPU" "$py" -m pytest -q -p no:cacheprovider tests/python/test_gpu.py
+if [ "$mode" = smoke ]; then # a first look in little device time: correctness, then W1 on the GPU
+  step "unit: CUDA boundary (kernels compile, GPU initialises)" 25 "$t_lib" cuda:: --test-threads 1
+  step "engine vs f64 reference on the GPU (mid-size, random, adversarial)" 45 "$t_ref" --ignored gpu_paths --test-threads 1 --nocapture
+  step "W1 engine on the GPU" 30 "$bench" --workloads w1 --repeats 3 --cpu-threads "" --out "$results/gpu_engine_w1_smoke.json"
+  echo "gpu_test.sh: $failures step(s) failed"
+  exit "$failures"
+fi
+step "unit: CUDA boundary (kernels compile, GPU initialises)" 60 "$t_lib" cuda:: --test-threads 1
+step "engine vs f64 reference on the GPU" 240 "$t_ref" --ignored gpu_ --test-threads 1 --nocapture
+step "engine: device auto/cuda" 60 "$t_ref" device --test-threads 1
+step "service: engine.device honoured" 60 "$t_service" the_engine_device_setting --test-threads 1
 if [ "$mode" = quick ]; then
-  step "W1 engine (GPU and CPU)" "$bench" --workloads w1 --repeats 3 --cpu-threads 16 --cpu-repeats 1 --out "$results/gpu_engine_quick.json"
-  step "W1 end to end through the service" "$py" benches/gpu_e2e.py --workload w1 --repeats 3 --cpu-repeats 1 --binary "$sel" --out "$results/gpu_e2e_w1_quick.json"
+  step "W1 engine (GPU and CPU)" 120 "$bench" --workloads w1 --repeats 3 --cpu-threads 16 --cpu-repeats 1 --out "$results/gpu_engine_w1.json"
+  step "W1 end to end through the service" 120 "$py" benches/gpu_e2e.py --workload w1 --repeats 3 --cpu-repeats 1 --binary "$sel" --out "$results/gpu_e2e_w1.json"
+  step "service vs Python reference on the GPU" 120 "$py" -m pytest -q -p no:cacheprovider tests/python/test_gpu.py
 else
-  step "W1 and W2 engine (GPU f32/TF32, CPU 16 and 2 threads)" "$bench" --workloads w1,w2 --repeats 5 --cpu-threads 16,2 --cpu-repeats 2 --out "$results/gpu_engine.json"
-  step "W1 end to end through the service" "$py" benches/gpu_e2e.py --workload w1 --repeats 5 --tf32 --binary "$sel" --out "$results/gpu_e2e_w1.json"
-  step "W2 end to end through the service" "$py" benches/gpu_e2e.py --workload w2 --repeats 3 --cpu-repeats 1 --tf32 --binary "$sel" --out "$results/gpu_e2e_w2.json"
+  step "W1 engine (GPU f32/TF32, CPU 16 and 2 threads)" 150 "$bench" --workloads w1 --repeats 5 --cpu-threads 16,2 --cpu-repeats 2 --out "$results/gpu_engine_w1.json"
+  step "W1 end to end through the service" 150 "$py" benches/gpu_e2e.py --workload w1 --repeats 5 --tf32 --binary "$sel" --out "$results/gpu_e2e_w1.json"
+  step "service vs Python reference on the GPU" 150 "$py" -m pytest -q -p no:cacheprovider tests/python/test_gpu.py
+  step "W2 engine (GPU f32/TF32, CPU 16 threads)" 200 "$bench" --workloads w2 --repeats 3 --cpu-threads 16 --cpu-repeats 1 --out "$results/gpu_engine_w2.json"
+  step "W2 end to end through the service" 200 "$py" benches/gpu_e2e.py --workload w2 --repeats 2 --cpu-repeats 1 --binary "$sel" --out "$results/gpu_e2e_w2.json"
 fi
 echo "gpu_test.sh: $failures step(s) failed"
 exit "$failures"

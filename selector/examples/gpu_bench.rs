@@ -306,7 +306,13 @@ fn main() {
             backend::pin_for_benchmark(None);
             runs.push((pinned, Some(bound(rate))));
         }
-        for &threads in &args.cpu_threads {
+        // W2 takes minutes per CPU run below ~8 threads: only the first (largest) count.
+        let thread_counts = if shape.name == "W2" {
+            &args.cpu_threads[..args.cpu_threads.len().min(1)]
+        } else {
+            &args.cpu_threads[..]
+        };
+        for &threads in thread_counts {
             let opts = EngineOptions {
                 threads,
                 ..EngineOptions::default()

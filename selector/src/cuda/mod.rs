@@ -280,6 +280,11 @@ impl Gpu {
             1,
             src.len().max(1),
         )?;
+        // `dst` was allocated in stream order on the compute stream: the copy stream may write
+        // it only after that point of the compute stream.
+        self.copy
+            .join(&self.compute)
+            .map_err(|e| GpuError::call("cuStreamWaitEvent", e))?;
         if !src.is_empty() {
             let mut view = dst.slice_mut(offset..offset + src.len());
             self.copy
