@@ -3,11 +3,12 @@
 # from a bundle made by scripts/gpu_bundle.sh (no Rust toolchain needed) or from a built
 # checkout (bin/ absent: uses target/release and cargo's test executables).
 #
-#   bash scripts/gpu_test.sh [smoke|quick|full]   # results in $AMF_GPU_RESULTS (default benches/results)
+#   bash scripts/gpu_test.sh [smoke|quick|w2|full]   # results in $AMF_GPU_RESULTS (default benches/results)
 #
 # smoke (~2 min): the engine's GPU paths against the f64 reference, W1 on the GPU alone;
-# quick: every GPU test (Rust and through the service) and W1 on the GPU and 16 CPU cores;
-# full (default, ~6-8 min): also W2, the TF32 selector and more repeats (the README's GPU table).
+# quick (~5 min): every GPU test (Rust and through the service), then W1 on the GPU (f32 and
+#   TF32) beside the machine's CPU cores, engine and end to end;
+# w2 (~5 min): W2 the same way; full (default): quick, then w2 (the README's GPU table).
 set -uo pipefail
 cd "$(dirname "$0")/.."
 mode=${1:-full}
@@ -31,6 +32,8 @@ libdirs=$(find "$site/nvidia" -name 'lib*.so*' \( -name 'libcublas*' -o -name 'l
 export LD_LIBRARY_PATH="${libdirs}${LD_LIBRARY_PATH:-}"
 export AMF_EXPECT_CUDA=1 AMF_GPU_RESULTS="$results" RUST_BACKTRACE=1
 nvidia-smi --query-gpu=name,memory.total,driver_version,clocks.sm,clocks.max.sm --format=csv || true
+AMF_GPU_NAME=$(nvidia-smi --query-gpu=name --format=csv,noheader 2>/dev/null | head -n 1)
+export AMF_GPU_NAME
 df -h /dev/shm || true
 echo "LD_LIBRARY_PATH=$LD_LIBRARY_PATH"
 
@@ -50,27 +53,30 @@ else
 fi
 export PYTHONPATH="$PWD/python:${PYTHONPATH:-}" AMF_SELECTOR_BIN="$PWD/$sel"
 
-if [ "$mode" = smoke ]; then # a first look in little device time: correctness, then W1 on the GPU
-  step "unit: CUDA boundary (kernels compile, GPU initialises)" 25 "$t_lib" cuda:: --test-threads 1
-  step "engine vs f64 reference on the GPU (mid-size, random, adversarial)" 45 "$t_ref" --ignored gpu_paths --test-threads 1 --nocapture
-  step "W1 engine on the GPU" 30 "$bench" --workloads w1 --repeats 3 --cpu-threads "" --out "$results/gpu_engine_w1_smoke.json"
-  echo "gpu_test.sh: $failures step(s) failed"
-  exit "$failures"
-fi
-step "unit: CUDA boundary (kernels compile, GPU initialises)" 60 "$t_lib" cuda:: --test-threads 1
-step "engine vs f64 reference on the GPU" 240 "$t_ref" --ignored gpu_ --test-threads 1 --nocapture
-step "engine: device auto/cuda" 60 "$t_ref" device --test-threads 1
-step "service: engine.device honoured" 60 "$t_service" the_engine_device_setting --test-threads 1
-if [ "$mode" = quick ]; then
-  step "W1 engine (GPU and CPU)" 120 "$bench" --workloads w1 --repeats 3 --cpu-threads 16 --cpu-repeats 1 --out "$results/gpu_engine_w1.json"
-  step "W1 end to end through the service" 120 "$py" benches/gpu_e2e.py --workload w1 --repeats 3 --cpu-repeats 1 --binary "$sel" --out "$results/gpu_e2e_w1.json"
-  step "service vs Python reference on the GPU" 120 "$py" -m pytest -q -p no:cacheprovider tests/python/test_gpu.py
-else
-  step "W1 engine (GPU f32/TF32, CPU 16 and 2 threads)" 150 "$bench" --workloads w1 --repeats 5 --cpu-threads 16,2 --cpu-repeats 2 --out "$results/gpu_engine_w1.json"
-  step "W1 end to end through the service" 150 "$py" benches/gpu_e2e.py --workload w1 --repeats 5 --tf32 --binary "$sel" --out "$results/gpu_e2e_w1.json"
-  step "service vs Python reference on the GPU" 150 "$py" -m pytest -q -p no:cacheprovider tests/python/test_gpu.py
+tests() {
+  step "unit: CUDA boundary (kernels compile, GPU initialises)" 60 "$t_lib" cuda:: --test-threads 1
+  step "engine vs f64 reference on the GPU" 150 "$t_ref" --ignored gpu_ --test-threads 1 --nocapture
+  step "engine: device auto/cuda" 60 "$t_ref" device --test-threads 1
+  step "service: engine.device honoured" 60 "$t_service" the_engine_device_setting --test-threads 1
+  step "service vs Python reference on the GPU" 90 "$py" -m pytest -q -p no:cacheprovider tests/python/test_gpu.py
+}
+w1() {
+  step "W1 engine (GPU f32/TF32, CPU 16 and 2 threads)" 120 "$bench" --workloads w1 --repeats 5 --cpu-threads 16,2 --cpu-repeats 2 --out "$results/gpu_engine_w1.json"
+  step "W1 end to end through the service" 120 "$py" benches/gpu_e2e.py --workload w1 --repeats 5 --tf32 --binary "$sel" --out "$results/gpu_e2e_w1.json"
+}
+w2() {
   step "W2 engine (GPU f32/TF32, CPU 16 threads)" 200 "$bench" --workloads w2 --repeats 3 --cpu-threads 16 --cpu-repeats 1 --out "$results/gpu_engine_w2.json"
-  step "W2 end to end through the service" 200 "$py" benches/gpu_e2e.py --workload w2 --repeats 2 --cpu-repeats 1 --binary "$sel" --out "$results/gpu_e2e_w2.json"
-fi
+  step "W2 end to end through the service" 240 "$py" benches/gpu_e2e.py --workload w2 --repeats 2 --cpu-repeats 1 --binary "$sel" --out "$results/gpu_e2e_w2.json"
+}
+case "$mode" in
+  smoke) # a first look in little device time: correctness, then W1 on the GPU
+    step "unit: CUDA boundary (kernels compile, GPU initialises)" 25 "$t_lib" cuda:: --test-threads 1
+    step "engine vs f64 reference on the GPU (mid-size, random, adversarial)" 45 "$t_ref" --ignored gpu_paths --test-threads 1 --nocapture
+    step "W1 engine on the GPU" 30 "$bench" --workloads w1 --repeats 3 --cpu-threads "" --out "$results/gpu_engine_w1_smoke.json" ;;
+  quick) tests; w1 ;;
+  w2) w2 ;;
+  full) tests; w1; w2 ;;
+  *) echo "usage: gpu_test.sh [smoke|quick|w2|full]"; exit 2 ;;
+esac
 echo "gpu_test.sh: $failures step(s) failed"
 exit "$failures"
