@@ -6,8 +6,8 @@
 #   bash scripts/gpu_test.sh [smoke|quick|w2|full]   # results in $AMF_GPU_RESULTS (default benches/results)
 #
 # smoke (~2 min): the engine's GPU paths against the f64 reference, W1 on the GPU alone;
-# quick (~5 min): every GPU test (Rust and through the service), then W1 on the GPU (f32 and
-#   TF32) beside the machine's CPU cores, engine and end to end;
+# quick (~5 min): every GPU test (the engine's, then, after W1 on the GPU (f32 and TF32) beside
+#   the machine's CPU cores, engine and end to end, the service's);
 # w2 (~5 min): W2 the same way; full (default): quick, then w2 (the README's GPU table).
 set -uo pipefail
 cd "$(dirname "$0")/.."
@@ -53,10 +53,12 @@ else
 fi
 export PYTHONPATH="$PWD/python:${PYTHONPATH:-}" AMF_SELECTOR_BIN="$PWD/$sel"
 
-tests() {
+engine_tests() {
   step "unit: CUDA boundary (kernels compile, GPU initialises)" 60 "$t_lib" cuda:: --test-threads 1
   step "engine vs f64 reference on the GPU" 150 "$t_ref" --ignored gpu_ --test-threads 1 --nocapture
   step "engine: device auto/cuda" 60 "$t_ref" device --test-threads 1
+}
+service_tests() {
   step "service: engine.device honoured" 60 "$t_service" the_engine_device_setting --test-threads 1
   step "service vs Python reference on the GPU" 90 "$py" -m pytest -q -p no:cacheprovider tests/python/test_gpu.py
 }
@@ -73,9 +75,9 @@ case "$mode" in
     step "unit: CUDA boundary (kernels compile, GPU initialises)" 25 "$t_lib" cuda:: --test-threads 1
     step "engine vs f64 reference on the GPU (mid-size, random, adversarial)" 45 "$t_ref" --ignored gpu_paths --test-threads 1 --nocapture
     step "W1 engine on the GPU" 30 "$bench" --workloads w1 --repeats 3 --cpu-threads "" --out "$results/gpu_engine_w1_smoke.json" ;;
-  quick) tests; w1 ;;
+  quick) engine_tests; w1; service_tests ;;
   w2) w2 ;;
-  full) tests; w1; w2 ;;
+  full) engine_tests; w1; service_tests; w2 ;;
   *) echo "usage: gpu_test.sh [smoke|quick|w2|full]"; exit 2 ;;
 esac
 echo "gpu_test.sh: $failures step(s) failed"
