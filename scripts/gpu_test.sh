@@ -5,7 +5,7 @@
 #
 #   bash scripts/gpu_test.sh [smoke|short|quick|w2|full]   # results in $AMF_GPU_RESULTS (default benches/results)
 #
-# smoke (~2 min): the engine's GPU paths against the f64 reference, W1 on the GPU alone;
+# smoke (~2 min): the engine's GPU paths against the f64 reference, W1 on the GPU and 16 threads;
 # short (~4 min): all the engine's GPU tests, W1 engine and end to end beside the CPU, 3 repeats;
 # quick (~5 min): every GPU test (the engine's, then, after W1 on the GPU (f32 and TF32) beside
 #   the machine's CPU cores, engine and end to end, the service's);
@@ -72,10 +72,10 @@ w2() {
   step "W2 end to end through the service" 240 "$py" benches/gpu_e2e.py --workload w2 --repeats 2 --cpu-repeats 1 --binary "$sel" --out "$results/gpu_e2e_w2.json"
 }
 case "$mode" in
-  smoke) # a first look in little device time: correctness, then W1 on the GPU
+  smoke) # a first look in little device time: correctness, then W1
     step "unit: CUDA boundary (kernels compile, GPU initialises)" 25 "$t_lib" cuda:: --test-threads 1
     step "engine vs f64 reference on the GPU (mid-size, random, adversarial)" 45 "$t_ref" --ignored gpu_paths --test-threads 1 --nocapture
-    step "W1 engine on the GPU" 30 "$bench" --workloads w1 --repeats 3 --cpu-threads "" --out "$results/gpu_engine_w1_smoke.json" ;;
+    step "W1 engine on the GPU and 16 CPU threads" 45 "$bench" --workloads w1 --repeats 3 --cpu-threads 16 --cpu-repeats 1 --out "$results/gpu_engine_w1_smoke.json" ;;
   short) # the engine against the reference and W1 beside the CPU, in about 4 minutes
     step "unit: CUDA boundary (kernels compile, GPU initialises)" 30 "$t_lib" cuda:: --test-threads 1
     step "engine vs f64 reference on the GPU" 90 "$t_ref" --ignored gpu_ --test-threads 1 --nocapture
