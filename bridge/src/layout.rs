@@ -8,7 +8,7 @@ use core::mem::{align_of, offset_of, size_of};
 use serde::Serialize;
 use std::collections::BTreeMap;
 
-use crate::outcome::ComputeMode;
+use crate::outcome::{ComputeDevice, ComputeMode, CrossPrecision, DeviceFallback};
 use crate::service::ServiceNames;
 use crate::view::{Kernel, Objective};
 use crate::wire::*;
@@ -72,6 +72,12 @@ pub struct WireLayout {
     pub kinds: BTreeMap<&'static str, u32>,
     /// Compute-mode codes by name (response header field `mode`).
     pub modes: BTreeMap<&'static str, u32>,
+    /// Codes of the `compute_device` response scalar by name.
+    pub compute_devices: BTreeMap<&'static str, u32>,
+    /// Codes of the `cross_precision` response scalar by name.
+    pub cross_precisions: BTreeMap<&'static str, u32>,
+    /// Codes of the `device_fallback` response scalar by name.
+    pub device_fallbacks: BTreeMap<&'static str, u32>,
     /// GP kernel profiles (header field `kernel`).
     pub kernels: BTreeMap<&'static str, u32>,
     /// Service names with `{instance}` where the instance name goes.
@@ -194,6 +200,18 @@ pub fn wire_layout() -> WireLayout {
         modes: ComputeMode::ALL
             .iter()
             .map(|m| (m.name(), m.code()))
+            .collect(),
+        compute_devices: ComputeDevice::ALL
+            .iter()
+            .map(|d| (d.name(), d.code()))
+            .collect(),
+        cross_precisions: CrossPrecision::ALL
+            .iter()
+            .map(|p| (p.name(), p.code()))
+            .collect(),
+        device_fallbacks: DeviceFallback::ALL
+            .iter()
+            .map(|f| (f.name(), f.code()))
             .collect(),
         kernels: Kernel::ALL.iter().map(|k| (k.name(), k.code())).collect(),
         services: ServiceNames::template(),

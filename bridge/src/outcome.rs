@@ -76,6 +76,93 @@ pub struct SamplingSummary {
     pub top_pick_confidence: f64,
 }
 
+/// Where a ranking's dense products ran.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ComputeDevice {
+    /// The CPU engine (faer and the vectorised lanes).
+    #[default]
+    Cpu,
+    /// A CUDA GPU (cuBLAS and the NVRTC kernels).
+    Cuda,
+}
+
+/// Arithmetic of a ranking's target × candidate cross products.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum CrossPrecision {
+    /// The objective has no cross products (`uncertainty`, `vtl` through the target moment,
+    /// `uniform`, `rebalance`).
+    #[default]
+    None,
+    /// f32 products with f32 accumulation.
+    F32,
+    /// TF32 tensor-core products with f32 accumulation (GPU only, when configured).
+    Tf32,
+    /// f64 products (requests whose cross products are too small for f32 to pay).
+    F64,
+}
+
+/// Why a selector configured for a GPU (`engine.device` "cuda" or "auto") computed a ranking
+/// on the CPU.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum DeviceFallback {
+    /// None: the ranking ran where it was configured to (or the selector is CPU-only).
+    #[default]
+    None,
+    /// `auto`: the cross products are below `engine.gpu_min_gflop`, where the CPU is as fast.
+    SmallRequest,
+    /// The GPU backend does not implement this route (one-row-block or moment `vtl`, sampled
+    /// rankings, `uniform`, `rebalance`, pool and GP requests' own reductions).
+    Unsupported,
+    /// `auto` on a machine without a usable GPU.
+    NoGpu,
+    /// The GPU had too little free memory (or budget) for the request.
+    Memory,
+    /// A GPU call failed (the CPU then computed the ranking; the selector log has the error).
+    GpuError,
+}
+
+macro_rules! wire_codes {
+    ($t:ty { $($variant:ident = $code:expr, $name:expr;)* }) => {
+        impl $t {
+            /// Every value, in wire-code order.
+            pub const ALL: &'static [$t] = &[$(<$t>::$variant,)*];
+            /// The value's code on the wire.
+            pub fn code(self) -> u32 { match self { $(<$t>::$variant => $code,)* } }
+            /// The value a wire code stands for (`None` for an unknown code).
+            pub fn from_code(code: u32) -> Option<Self> {
+                match code { $($code => Some(<$t>::$variant),)* _ => None }
+            }
+            /// The value's name, as the Python client and the JSON output spell it.
+            pub fn name(self) -> &'static str { match self { $(<$t>::$variant => $name,)* } }
+        }
+    };
+}
+
+wire_codes!(ComputeDevice { Cpu = 0, "cpu"; Cuda = 1, "cuda"; });
+wire_codes!(CrossPrecision { None = 0, "none"; F32 = 1, "f32"; Tf32 = 2, "tf32"; F64 = 3, "f64"; });
+wire_codes!(DeviceFallback {
+    None = 0, "none";
+    SmallRequest = 1, "small_request";
+    Unsupported = 2, "unsupported";
+    NoGpu = 3, "no_gpu";
+    Memory = 4, "memory";
+    GpuError = 5, "gpu_error";
+});
+
+/// Where and how a ranking was computed (response sections 47-49).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct DeviceReport {
+    /// Where the dense products ran.
+    pub device: ComputeDevice,
+    /// The arithmetic of the cross products.
+    pub precision: CrossPrecision,
+    /// Why a GPU-configured selector ran this ranking on the CPU, if it did.
+    pub fallback: DeviceFallback,
+}
+
 /// Wall-clock time of each phase, in microseconds.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
 pub struct Timings {
@@ -103,6 +190,10 @@ pub struct RankOutcome {
     pub sampling: Option<SamplingSummary>,
     /// Time of each phase.
     pub timings: Timings,
+    /// Where the dense products ran, in which precision, and why not on the GPU if one was
+    /// configured.
+    #[serde(default)]
+    pub device: DeviceReport,
 }
 
 /// The answer to any request kind: the ranking, plus what only some kinds report.

@@ -28,6 +28,9 @@ from .wire import (
     REQUEST_MAGIC,
     REQUEST_SECTIONS,
     RESPONSE_MAGIC,
+    ComputeDevice,
+    CrossPrecision,
+    DeviceFallback,
     DType,
     ErrorCode,
     Field,
@@ -691,6 +694,9 @@ class ResponsePlan:
 
         residual = scalar(Field.KERNEL_RESIDUAL)
         rank = scalar(Field.FEATURE_RANK)
+        device = _code(ComputeDevice, scalar(Field.COMPUTE_DEVICE))
+        precision = _code(CrossPrecision, scalar(Field.CROSS_PRECISION))
+        fallback = _code(DeviceFallback, scalar(Field.DEVICE_FALLBACK))
         sampling = None
         if self.mode is Mode.SAMPLED:
             sampling = built(
@@ -722,6 +728,9 @@ class ResponsePlan:
             request_id=int(request_id),
             kernel_residual=math.nan if residual is None else float(residual),
             feature_rank=None if rank is None else int(rank),
+            device=device,
+            cross_precision=precision,
+            device_fallback=fallback,
         )
 
 
@@ -791,6 +800,8 @@ def response_plan(header: ResponseHeader) -> ResponsePlan:
         raise ProtocolError(f"ranking has {n_ranked} tasks but {n_scores} scores")
     scalar(Field.KERNEL_RESIDUAL, DType.F64)
     scalar(Field.FEATURE_RANK, DType.U32)
+    for field in (Field.COMPUTE_DEVICE, Field.CROSS_PRECISION, Field.DEVICE_FALLBACK):
+        scalar(field, DType.U32)
     lengths = {
         vector(Field.DIAG_MEAN_VARIANCE, DType.F64),
         vector(Field.DIAG_EFFECTIVE_SAMPLE_SIZE, DType.F64),
@@ -865,6 +876,16 @@ def check_payload_bytes(payload_bytes: int, available_bytes: int | None) -> None
         raise ProtocolError(
             f"response claims {payload_bytes} payload bytes but carries {available_bytes}"
         )
+
+
+def _code(table: type[ComputeDevice | CrossPrecision | DeviceFallback], value: Any) -> str:
+    """Return the wire name of a required device scalar of a ranking (protocol v3)."""
+    if value is None:
+        raise ProtocolError(f"the response lacks its {table.__name__} section")
+    try:
+        return table(int(value)).wire_name
+    except ValueError as err:
+        raise ProtocolError(f"unknown {table.__name__} code {value} in the response") from err
 
 
 @dataclass(frozen=True)

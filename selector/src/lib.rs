@@ -7,10 +7,15 @@
 //!
 //! What the engine computes, and why it is built the way it is, is in the repository's
 //! `docs/design.md`; the module map of the engine is at the top of [`engine`].
+//!
+//! `unsafe` code is confined to [`cuda`], the audited boundary to the CUDA driver and
+//! libraries (every block there carries a `// SAFETY:` note); everywhere else it is refused.
 
 #![deny(missing_docs)]
+#![deny(unsafe_code)]
 
 pub mod config;
+pub mod cuda;
 pub mod engine;
 pub mod fault_injection;
 pub mod gp;

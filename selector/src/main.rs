@@ -109,7 +109,11 @@ fn run(cli: Cli, entered: Instant) -> Result<(), Box<dyn std::error::Error>> {
             timings,
         } => {
             let config = Config::load(config.as_deref())?;
-            let (outcome, phases) = offline::rank_file_timed(&input, &config.handler())?;
+            let handler = config.handler();
+            amf_selector::engine::backend::init(&handler.engine.gpu).map_err(|e| {
+                format!("engine.device = \"cuda\", but {e} (use device = \"auto\" to fall back to the CPU)")
+            })?;
+            let (outcome, phases) = offline::rank_file_timed(&input, &handler)?;
             let writing = Instant::now();
             if output.as_os_str() == "-" {
                 println!("{}", serde_json::to_string_pretty(&outcome)?);

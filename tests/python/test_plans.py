@@ -167,6 +167,9 @@ def random_answer(rng: np.random.Generator) -> tuple[dict[wire.Field, np.ndarray
         wire.Field.DIAG_MEAN_VARIANCE: rng.random(n_tasks),
         wire.Field.DIAG_EFFECTIVE_SAMPLE_SIZE: np.where(rng.random(n_tasks) < 0.3, np.nan, 2.0),
         wire.Field.DIAG_TARGET_COUNT: rng.integers(0, 9, n_tasks).astype("<u4"),
+        wire.Field.COMPUTE_DEVICE: np.array(int(rng.integers(0, 2)), dtype="<u4"),
+        wire.Field.CROSS_PRECISION: np.array(int(rng.integers(0, 3)), dtype="<u4"),
+        wire.Field.DEVICE_FALLBACK: np.array(int(rng.integers(0, 3)), dtype="<u4"),
     }
     if rng.random() < 0.3:
         arrays[wire.Field.KERNEL_RESIDUAL] = np.array(rng.random() * 1e-10)
@@ -205,6 +208,11 @@ def same_ranking(a: amf_selector.Ranking, b: amf_selector.Ranking) -> None:
     )
     assert a.kernel_residual == b.kernel_residual or (
         math.isnan(a.kernel_residual) and math.isnan(b.kernel_residual)
+    )
+    assert (a.device, a.cross_precision, a.device_fallback) == (
+        b.device,
+        b.cross_precision,
+        b.device_fallback,
     )
     assert (a.sampling is None) == (b.sampling is None)
     if a.sampling is not None and b.sampling is not None:
@@ -386,6 +394,9 @@ def test_built_rankings_are_the_dataclasses_their_constructors_make():
         kernel_residual=0.0,
         feature_rank=None,
         sampling=Sampling(**sampling),
+        device="cuda",
+        cross_precision="tf32",
+        device_fallback="none",
     )
     fast, slow = built(Ranking, **ranking), Ranking(**ranking)
     assert type(fast) is Ranking and vars(fast) == vars(slow) and repr(fast) == repr(slow)
