@@ -304,7 +304,8 @@ class DiffusionEmbedder:
             per_draw = self.embedder(*inputs, actions=target, loss_inputs={"weight": weights / k})
         except NonFiniteEmbeddingError as err:  # name rows of the batch, not (row, draw) pairs
             bad = sorted({start + r // k for r in err.rows})
-            raise NonFiniteEmbeddingError(bad, len(bad), (start, stop), stop) from None
+            n = rows[ACTION].shape[0]
+            raise NonFiniteEmbeddingError(bad, len(bad), (start, stop), n) from None
         return per_draw.view(stop - start, k, -1).sum(dim=1)
 
     # ------------------------------------------------------------------------------------------
