@@ -5,6 +5,7 @@
 #
 #   bash benches/gpu_lerobot.sh                 # install what is missing into .venv-gpu, run
 #   bash benches/gpu_lerobot.sh --install-only  # only install (e.g. a first call carrying opencv)
+#   bash benches/gpu_lerobot.sh --policies act-small   # extra options go to the benchmark
 #
 # .venv-gpu sees the machine's torch (--system-site-packages); the carried wheels go in offline
 # without dependencies (the list is the benchmark's whole import closure); amf_selector comes
@@ -33,5 +34,7 @@ export PYTHONPATH=$PWD/python${PYTHONPATH:+:$PYTHONPATH} HF_HUB_OFFLINE=1
 "$venv/bin/python" -c "import torch, amf_selector.lerobot; print('torch', torch.__version__,
     'cuda', torch.cuda.is_available() and torch.cuda.get_device_name(0))"
 mkdir -p "$out_dir"
-"$venv/bin/python" benches/lerobot_embeddings.py --device "${AMF_DEVICE:-cuda}" --scale 16 \
-  --chunk-rows 2048 --repeats 5 --out "$out_dir/lerobot_embeddings_gpu.json"
+# 64x the CPU batches (the GPU is far from busy at the CPU's sizes); the timesteps-per-row study
+# does not depend on the device and is measured by the CPU run.
+"$venv/bin/python" benches/lerobot_embeddings.py --device "${AMF_DEVICE:-cuda}" --scale 64 \
+  --chunk-rows 2048 --repeats 5 --no-k-study --out "$out_dir/lerobot_embeddings_gpu.json" "$@"
