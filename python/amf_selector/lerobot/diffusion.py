@@ -22,11 +22,12 @@ abar_t) eps`` and regresses the U-Net's output on ``eps`` (``prediction_type="ep
   LeRobot's expected denoising loss, and it always covers low, middle and high noise levels,
   whose gradients differ most (one i.i.d. draw per row, what ``compute_loss`` uses, makes the
   embedding of a state mostly a function of its one random noise level).
-* **How many.** ``K = 8`` by default: the Gram matrix of the embeddings changes less from
-  ``K = 8`` to ``K = T`` than it does between two independent draws at ``K = 1`` (measured by
-  ``benches/lerobot_embeddings.py``, which reports this relative error against a ``K = T`` run);
-  it costs ``K`` U-Net passes per row. The observation encoder (the ResNet of image policies)
-  runs once per row, not ``K`` times.
+* **How many.** ``K = 8`` by default, measured by ``benches/lerobot_embeddings.py`` (small
+  config, 64 rows, after 300 training steps): the normalised Gram matrix of the embeddings (the
+  selector's kernel) is within 0.16 (relative Frobenius) of a ``K = T`` run, against 0.82 for
+  LeRobot's own single draw (``K = 1``); beyond 8 the error falls roughly as ``1/sqrt(K)`` (0.11
+  at 16, 0.09 at 32). It costs ``K`` U-Net passes per row; the observation encoder (the ResNet
+  of image policies) runs once per row, not ``K`` times.
 
 The embedding of row ``r`` is then the gradient w.r.t. ``final_conv[1]`` of
 ``mean_k loss(r; eps_rk, t_rk)``, where ``loss(r; eps, t)`` is exactly what LeRobot's
