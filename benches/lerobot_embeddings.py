@@ -40,9 +40,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import statistics
 import sys
-import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -60,6 +58,7 @@ from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig  
 from lerobot.policies.diffusion.modeling_diffusion import DiffusionPolicy  # noqa: E402
 
 import _harness as h  # noqa: E402
+from _torch_timing import median_seconds  # noqa: E402
 from amf_selector.lerobot import ACTEmbedder, DiffusionEmbedder  # noqa: E402
 
 STATE, ENV, ACTIONS, CAMERA, IMAGE = 2, 16, 2, "observation.images.top", (3, 96, 96)
@@ -133,23 +132,6 @@ def batch_for(policy: Any, n: int, device: torch.device, seed: int = 0) -> dict[
     return {k: v.to(device) for k, v in batch.items()}
 
 
-def _sync(device: torch.device) -> None:
-    if device.type == "cuda":
-        torch.cuda.synchronize(device)
-
-
-def _median_seconds(fn: Callable[[], Any], repeats: int, device: torch.device) -> float:
-    fn()  # warm-up (allocator, cuDNN autotuning, vmap tracing)
-    _sync(device)
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        _sync(device)
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times)
-
-
 def _diffusion_forward(embedder: DiffusionEmbedder, batch: dict[str, torch.Tensor]) -> Callable:
     """One denoising U-Net pass per (row, draw): the embedding's U-Net work without gradients."""
 
@@ -193,7 +175,7 @@ def time_policy(name: str, args: argparse.Namespace, device: torch.device) -> li
             "embed": lambda e=embedder: e(batch),
             "write": lambda e=embedder, out=out: e.write(batch, out=out),
         }
-        seconds = {key: _median_seconds(fn, args.repeats, device) for key, fn in timed.items()}
+        seconds = {key: median_seconds(fn, args.repeats, device) for key, fn in timed.items()}
         row: dict[str, Any] = {"policy": name, "case": label, "rows": n, "dim": d}
         for key, s in seconds.items():
             row[f"{key}_s"] = round(s, 4)

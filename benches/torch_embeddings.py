@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import statistics
 import sys
 import time
 from functools import partial
@@ -38,6 +37,7 @@ from torch import nn
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import _harness as h  # noqa: E402
+from _torch_timing import median_seconds  # noqa: E402
 from amf_selector.torch import Embedder, GaussianNLL  # noqa: E402
 
 OBS, HIDDEN, ACTIONS = 20, 256, 4
@@ -68,23 +68,6 @@ def split_mlp() -> nn.Module:
         nn.Tanh(),
         nn.Linear(HIDDEN, 2 * ACTIONS),
     )
-
-
-def _sync(device: torch.device) -> None:
-    if device.type == "cuda":
-        torch.cuda.synchronize(device)
-
-
-def _median_seconds(fn: Any, repeats: int, device: torch.device) -> float:
-    fn()  # warm-up (vmap tracing, allocator)
-    _sync(device)
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        _sync(device)
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times)
 
 
 def _loop_rate(model: nn.Module, head: nn.Module, obs: torch.Tensor, rows: int) -> float:
@@ -126,7 +109,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                     "vmap_grad": partial(vmapped, obs, **kw),
                     "write": partial(chunked.write, obs, out=out, **kw),
                 }
-                times = {k: _median_seconds(f, args.repeats, device) for k, f in cases.items()}
+                times = {k: median_seconds(f, args.repeats, device) for k, f in cases.items()}
                 row: dict[str, Any] = {"head": head_name, "label": label, "rows": n, "dim": d}
                 for key, seconds in times.items():
                     row[f"{key}_ms"] = round(1e3 * seconds, 3)
