@@ -7,8 +7,11 @@
 /// A row-major matrix view: `rows × cols` elements of `T`, row `i` at `data[i*cols .. (i+1)*cols]`.
 #[derive(Debug, Clone, Copy)]
 pub struct MatrixView<'a, T> {
+    /// Row-major elements, `rows × cols` of them.
     pub data: &'a [T],
+    /// Number of rows.
     pub rows: usize,
+    /// Number of columns.
     pub cols: usize,
 }
 
@@ -33,7 +36,7 @@ impl<'a, T> MatrixView<'a, T> {
     }
 }
 
-/// The objective a `rank` request optimises (DESIGN.md §3).
+/// The objective a `rank` request optimises (docs/design.md#semantics-of-rank).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Objective {
@@ -50,6 +53,7 @@ pub enum Objective {
 }
 
 impl Objective {
+    /// Every objective.
     pub const ALL: [Objective; 5] = [
         Objective::Amf,
         Objective::Vtl,
@@ -94,6 +98,7 @@ impl Objective {
 /// Scalar parameters of a `rank` request, already checked for range.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct RankParams {
+    /// The objective.
     pub objective: Objective,
     /// Demonstration noise ρ² (> 0).
     pub noise_var: f64,
@@ -123,7 +128,8 @@ impl Default for RankParams {
     }
 }
 
-/// A validated generic `rank` request (DESIGN.md §3), borrowed from its payload.
+/// A validated generic `rank` request (docs/design.md#the-rank-request), borrowed from its
+/// payload.
 ///
 /// Invariants established by validation: all matrices share `dim` columns and hold finite
 /// values; `targets.rows ≥ 1`; `candidate_block` is non-decreasing with every value `< n_blocks`
@@ -131,6 +137,7 @@ impl Default for RankParams {
 /// `≥ 0`; optional arrays, when present, have their documented lengths.
 #[derive(Debug, Clone, Copy)]
 pub struct RankRequestView<'a> {
+    /// Scalar parameters.
     pub params: RankParams,
     /// `f32[n_D, d]`, may have zero rows.
     pub conditioning: MatrixView<'a, f32>,
@@ -181,6 +188,7 @@ pub enum Kernel {
 }
 
 impl Kernel {
+    /// Every kernel.
     pub const ALL: [Kernel; 2] = [Kernel::Rbf, Kernel::Matern52];
 
     /// The wire code of this kernel (header field `kernel`).
@@ -231,6 +239,7 @@ impl Default for PoolParams {
 /// Kernel parameters of a GP request, already checked for range.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct GpParams {
+    /// Radial profile of both factors.
     pub kernel: Kernel,
     /// ℓ_s (finite, > 0).
     pub state_lengthscale: f64,
@@ -248,7 +257,7 @@ impl Default for GpParams {
     }
 }
 
-/// The trajectory pool shared by pool and GP requests (DESIGN.md §3, "Pool request").
+/// The trajectory pool shared by pool and GP requests (docs/design.md#pool-request).
 ///
 /// Invariants established by validation: `pool_traj` is non-decreasing, starts at 0 and steps
 /// by at most 1, so trajectory `i` owns a non-empty contiguous range of pool states and every
@@ -278,18 +287,21 @@ impl TrajectoryPool<'_> {
     }
 }
 
-/// A validated pool request (DESIGN.md §3), borrowed from its payload.
+/// A validated pool request (docs/design.md#pool-request), borrowed from its payload.
 ///
 /// Invariants established by validation, besides those of [`TrajectoryPool`]:
 /// `pool_embeddings` is `n_tasks × S × d` with `d ≥ 1`, finite; `conditioning`, when present,
 /// has `d` columns (possibly zero rows) and is finite; `task_counts` has `n_tasks` entries.
 #[derive(Debug, Clone, Copy)]
 pub struct PoolRequestView<'a> {
+    /// Scalar parameters (`n_tasks` is T of `pool_embeddings`).
     pub params: RankParams,
+    /// Importance-weight parameters.
     pub pool: PoolParams,
     /// `f32[T, S, d]` as a `(T·S) × d` matrix: row `c·S + s` is pool state `s` paired with task
     /// `c`.
     pub pool_embeddings: MatrixView<'a, f32>,
+    /// Trajectories of the pool states and their log-likelihoods.
     pub trajectories: TrajectoryPool<'a>,
     /// `f32[n_D, d]`; `None` selects the default (every pool state paired with its own
     /// trajectory's task); `Some` with zero rows is an explicitly empty conditioning set.
@@ -330,7 +342,7 @@ pub struct ConditioningPairs<'a> {
     pub tasks: &'a [u32],
 }
 
-/// A validated GP request (DESIGN.md §3), borrowed from its payload.
+/// A validated GP request (docs/design.md#gp-request), borrowed from its payload.
 ///
 /// Invariants established by validation, besides those of [`TrajectoryPool`]: `pool_states`
 /// is `S × d_s` with `d_s ≥ 1`, `task_features` is `n_tasks × d_c` with `d_c ≥ 1`, both finite;
@@ -340,12 +352,15 @@ pub struct ConditioningPairs<'a> {
 pub struct GpRequestView<'a> {
     /// `normalize` is read from the header but ignored: the GP kernel is never normalised.
     pub params: RankParams,
+    /// Importance-weight parameters.
     pub pool: PoolParams,
+    /// Kernel parameters.
     pub gp: GpParams,
     /// `f32[S, d_s]`: the raw pool states.
     pub pool_states: MatrixView<'a, f32>,
     /// `f32[T, d_c]`: the features f_c of each task.
     pub task_features: MatrixView<'a, f32>,
+    /// Trajectories of the pool states and their log-likelihoods.
     pub trajectories: TrajectoryPool<'a>,
     /// `None` selects the default (every pool state paired with its own trajectory's task);
     /// `Some` with zero rows is an explicitly empty conditioning set.

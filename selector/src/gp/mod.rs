@@ -1,5 +1,5 @@
-//! GP requests (AMF-GP, DESIGN.md §3): an explicit product kernel over (state, task) pairs,
-//! turned into exact finite features for the linear-kernel engine.
+//! GP requests (AMF-GP, docs/design.md#gp-request): an explicit product kernel over (state,
+//! task) pairs, turned into exact finite features for the linear-kernel engine.
 //!
 //! Every row the reduced request needs is a pair: a pool state s paired with a task c (the
 //! targets, the candidates and the default conditioning are all among the T·S pairs), or an
@@ -63,7 +63,9 @@ pub struct PairFeaturesOf<T> {
     /// n_pairs × rank, row-major: rows `c·S + s` for pool state s with task c, then row
     /// `T·S + k` for explicit conditioning pair k.
     pub phi: Vec<T>,
+    /// Rows of `phi`.
     pub n_pairs: usize,
+    /// Columns of `phi` (the number of features).
     pub rank: usize,
     /// Largest residual diagonal σ_p² − ‖φ(x)‖² over the pairs (f64 features, before rounding
     /// to f32).
