@@ -7,6 +7,7 @@ import os
 import stat
 import threading
 import time
+from collections.abc import Callable
 from types import TracebackType
 from typing import Any
 
@@ -27,7 +28,7 @@ from .wire import (
     validate_instance_name,
 )
 
-__all__ = ["Client", "RequestLoan", "Session"]
+__all__ = ["Client", "RequestLoan", "Session", "add_unmap_hook", "remove_unmap_hook"]
 
 _PAYLOAD = iox2.Slice[ctypes.c_uint64]
 # Open errors that mean "not there (yet)": retried until connect_timeout.
@@ -54,6 +55,34 @@ _DECODERS: dict[Kind, Any] = {
 
 def _error_name(err: BaseException) -> str:
     return str(err) or type(err).__name__
+
+
+# Run before any client deletes its ports (close, reconnect), which unmaps the shared-memory
+# segment its loans lived in; see add_unmap_hook.
+_UNMAP_HOOKS: list[Callable[[], None]] = []
+
+
+def add_unmap_hook(hook: Callable[[], None]) -> None:
+    """Run ``hook()`` just before any client deletes its ports (on close and on reconnect).
+
+    Deleting a client's ports unmaps the shared-memory segment its loans lived in. A layer that
+    attaches state to that memory (:mod:`amf_selector.gpu` registers it with CUDA) drops the
+    state here first. A hook must not raise: its errors are its own to log.
+    """
+    _UNMAP_HOOKS.append(hook)
+
+
+def remove_unmap_hook(hook: Callable[[], None]) -> None:
+    """Remove a hook added by :func:`add_unmap_hook` (no error if it is not there)."""
+    try:
+        _UNMAP_HOOKS.remove(hook)
+    except ValueError:
+        pass
+
+
+def _run_unmap_hooks() -> None:
+    for hook in list(_UNMAP_HOOKS):
+        hook()
 
 
 class Client:
@@ -177,6 +206,7 @@ class Client:
         self._service.try_cleanup_dead_nodes()
         for loan in list(self._loans):
             loan.release()
+        _run_unmap_hooks()
         for name in ("_listener", "_notifier", "_client"):
             port = getattr(self, name, None)
             if port is not None:
@@ -239,6 +269,7 @@ class Client:
             for loan in list(self._loans):
                 loan.release()
             self._closed = True
+            _run_unmap_hooks()
             for name in ("_listener", "_notifier", "_client"):
                 port = getattr(self, name, None)
                 if port is not None:

@@ -46,12 +46,15 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 from jax.flatten_util import ravel_pytree
+
+if TYPE_CHECKING:
+    from ..gpu import PinnedCopy
 
 __all__ = [
     "EMBEDDINGS",
@@ -494,8 +497,12 @@ class Embedder:
         actions: Any = None,
         key: jax.Array | None = None,
         row_offset: int = 0,
+        pinned: bool = True,
     ) -> np.ndarray:
         """Embed ``obs`` chunk by chunk straight into ``out`` (see :func:`write_embeddings`).
+
+        On a CUDA device the chunks are copied asynchronously into the CUDA-registered loan
+        (``pinned=False``: the plain ``np.asarray`` copy).
 
         Returns
         -------
@@ -511,6 +518,7 @@ class Embedder:
             key=key,
             row_offset=row_offset,
             chunk_rows=self.chunk_rows,
+            pinned=pinned,
         )
 
 
@@ -534,13 +542,25 @@ def write_embeddings(
     key: jax.Array | None = None,
     row_offset: int = 0,
     chunk_rows: int = 4096,
+    pinned: bool = True,
 ) -> np.ndarray:
     """Compute embeddings in fixed-size chunks and copy each into its rows of ``out``.
 
     Each chunk is dispatched to the device before the previous one is transferred back, so
-    device compute and the device-to-host copy overlap (JAX dispatches asynchronously). A chunk
-    crosses to the host once (``np.asarray``) and is copied once into ``out`` (``np.copyto``,
-    converting to ``out``'s dtype); the host never holds a second copy of the whole batch.
+    device compute and the device-to-host copy overlap (JAX dispatches asynchronously); the
+    host never holds a second copy of the whole batch.
+
+    How a chunk reaches ``out``:
+
+    * on a CUDA device, into a float32 C-contiguous ``out`` (a loan's view):
+      :class:`amf_selector.gpu.PinnedCopy`. The loan's shared-memory segment is registered with
+      CUDA once, and each chunk goes by DLPack (no copy on the device) to CuPy, else torch, whose
+      asynchronous copy writes it straight into ``out`` at the link's speed while the next chunk
+      is computed. Without either (or where registration is refused, or ``out`` is an ordinary
+      array) it is the plain path below, with one log line saying why;
+    * otherwise (the CPU backend, another dtype of ``out``, ``pinned=False``): the chunk crosses
+      to the host once (``np.asarray``) and is copied once into ``out`` (``np.copyto``,
+      converting to ``out``'s dtype). From a GPU this runs at 1-2 GB/s.
 
     Parameters
     ----------
@@ -563,11 +583,14 @@ def write_embeddings(
         Global index of ``obs[0]``.
     chunk_rows : int, optional
         Rows per chunk; the last chunk is padded to this size (one compile).
+    pinned : bool, optional
+        Whether to copy through a CUDA-registered loan where possible (default True); False
+        always takes the plain path.
 
     Returns
     -------
     numpy.ndarray
-        ``out``.
+        ``out``. When the call returns or raises, no copy into ``out`` is in flight.
 
     Raises
     ------
@@ -582,22 +605,47 @@ def write_embeddings(
     if n == 0:
         return out
     size = int(chunk_rows)
+    use_pinned = (
+        pinned and out.dtype == np.float32 and out.flags.c_contiguous and out.flags.writeable
+    )
+    sink = _pinned_copy(out) if use_pinned else None
     pending: tuple[int, int, jax.Array] | None = None
-    for start in range(0, n, size):
-        stop = min(start + size, n)
-        obs_c = _pad_rows(obs[start:stop], size)
-        act_c = None if actions is None else _pad_rows(actions[start:stop], size)
-        result = fn(params, obs_c, act_c, key, jnp.int32(row_offset + start))
-        if pending is not None:
-            _copy_chunk(out, *pending)
-        pending = (start, stop, result)
-    assert pending is not None
-    _copy_chunk(out, *pending)
+    try:
+        for start in range(0, n, size):
+            stop = min(start + size, n)
+            obs_c = _pad_rows(obs[start:stop], size)
+            act_c = None if actions is None else _pad_rows(actions[start:stop], size)
+            result = fn(params, obs_c, act_c, key, jnp.int32(row_offset + start))
+            if pending is not None:
+                _copy_chunk(out, sink, *pending)
+            pending = (start, stop, result)
+        assert pending is not None
+        _copy_chunk(out, sink, *pending)
+    finally:
+        if sink is not None:
+            sink.close()  # waits for the copies in flight, also after an error
     return out
 
 
-def _copy_chunk(out: np.ndarray, start: int, stop: int, result: jax.Array) -> None:
+def _pinned_copy(out: np.ndarray) -> PinnedCopy | None:
+    try:
+        from ..gpu import PinnedCopy
+    except ImportError:  # this file loaded on its own (bench_embeddings.py): plain copies only
+        return None
+    return PinnedCopy(out)
+
+
+def _copy_chunk(
+    out: np.ndarray, sink: PinnedCopy | None, start: int, stop: int, result: jax.Array
+) -> None:
+    if result.ndim != 2 or result.shape[1] != out.shape[1]:
+        raise ValueError(
+            f"out has {out.shape[1]} columns but the embedding has shape {result.shape[1:]}"
+        )
+    if sink is not None:
+        # The chunk before this one is being copied while this one computed; wait for this one
+        # on the host (its DLPack export then needs no device-side wait).
+        sink(start, stop, result.block_until_ready())
+        return
     host = np.asarray(result)
-    if host.shape[1] != out.shape[1]:
-        raise ValueError(f"out has {out.shape[1]} columns but the embedding has {host.shape[1]}")
     np.copyto(out[start:stop], host[: stop - start], casting="same_kind")

@@ -14,7 +14,7 @@ policy that holds off forgetting. See ``python/amf_selector/torch/README.md``.
 """
 
 from .batch import count_rows, slice_rows
-from .chunks import ChunkCopy, HostCopy, TensorCopy, check_out, write_chunks
+from .chunks import ChunkCopy, HostCopy, TensorCopy, check_out, default_copy, write_chunks
 from .embedder import EMBEDDINGS, METHODS, Embedder, NonFiniteEmbeddingError
 from .loglik import trajectory_log_likelihoods
 from .losses import L1, LABELS, LOSSES, MSE, CallableLoss, GaussianNLL, element_weights
@@ -39,6 +39,7 @@ __all__ = [
     "TensorCopy",
     "check_out",
     "count_rows",
+    "default_copy",
     "element_weights",
     "row_noise",
     "slice_rows",

@@ -10,8 +10,9 @@ Two small pieces, kept apart so that each can be replaced on its own:
 * a :class:`ChunkCopy` moves one computed chunk into rows ``[a, b)`` of the destination.
   :class:`HostCopy`, the default, does it with one ``Tensor.copy_`` straight into a numpy array
   (e.g. a loaned shared-memory view): a plain copy for CPU tensors, a synchronous
-  device-to-pageable-host copy for GPU tensors. A registered, asynchronous, double-buffered GPU
-  copy is another :class:`ChunkCopy` with the same three methods.
+  device-to-pageable-host copy for GPU tensors. :class:`amf_selector.gpu.PinnedCopy` is the
+  one for GPU tensors: it registers the loan's shared-memory segment with CUDA and copies
+  asynchronously, double-buffered (:func:`default_copy` picks it for a CUDA embedder).
 """
 
 from __future__ import annotations
@@ -22,7 +23,9 @@ from typing import Protocol
 import numpy as np
 import torch
 
-__all__ = ["ChunkCopy", "HostCopy", "TensorCopy", "check_out", "write_chunks"]
+from ..gpu import PinnedCopy
+
+__all__ = ["ChunkCopy", "HostCopy", "TensorCopy", "check_out", "default_copy", "write_chunks"]
 
 
 class ChunkCopy(Protocol):
@@ -116,6 +119,19 @@ class HostCopy:
 
     def close(self) -> None:
         """Nothing is left in flight: each copy above is synchronous."""
+
+
+def default_copy(out: np.ndarray, device: torch.device) -> ChunkCopy:
+    """Return the copy step of a write into ``out`` from an embedder on ``device``.
+
+    :class:`HostCopy` on the CPU; on a CUDA device :class:`amf_selector.gpu.PinnedCopy`
+    (registered loan, asynchronous, double-buffered), which falls back to the plain copy by
+    itself, logging why once, where registration is not possible (e.g. ``out`` is an ordinary
+    numpy array rather than a loan's view).
+    """
+    if device.type == "cuda":
+        return PinnedCopy(out)
+    return HostCopy(out)
 
 
 class TensorCopy:

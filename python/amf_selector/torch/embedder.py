@@ -35,7 +35,7 @@ from torch import nn
 from torch.func import functional_call, grad, vmap
 
 from .batch import check_device, count_rows, slice_rows
-from .chunks import ChunkCopy, HostCopy, TensorCopy, check_out, write_chunks
+from .chunks import ChunkCopy, TensorCopy, check_out, default_copy, write_chunks
 from .head import HeadCapture, resolve_head
 from .losses import LABELS, CallableLoss, Loss, element_weights, resolve_loss
 from .noise import row_noise
@@ -265,7 +265,8 @@ class Embedder:
 
         Every input and ``out`` are checked before anything is computed or written; each chunk
         is checked (finite) before it is copied. A chunk crosses to the host once: it is
-        copied directly into its rows of ``out``.
+        copied directly into its rows of ``out``. When the call returns or raises, no copy into
+        ``out`` is in flight.
 
         Parameters
         ----------
@@ -275,8 +276,11 @@ class Embedder:
             The destination, writable and C-contiguous: typically a loan's view
             (``req.targets``, ``req.candidates[i:j]``, ``req.conditioning``).
         copy : ChunkCopy, optional
-            The copy step (default :class:`~amf_selector.torch.HostCopy` of ``out``); it is
-            closed on every exit path.
+            The copy step; it is closed on every exit path. Default
+            (:func:`~amf_selector.torch.default_copy`): :class:`~amf_selector.torch.HostCopy`
+            of ``out`` on the CPU; on a CUDA device :class:`amf_selector.gpu.PinnedCopy`, which
+            registers the loan's segment with CUDA once and copies each chunk asynchronously
+            while the next one is computed (the plain copy, logged once, where it cannot).
 
         Returns
         -------
@@ -295,7 +299,7 @@ class Embedder:
         if batch.n == 0:
             return out
         compute = partial(self._checked_chunk, batch)
-        write_chunks(compute, batch.n, self.chunk_rows, copy or HostCopy(out))
+        write_chunks(compute, batch.n, self.chunk_rows, copy or default_copy(out, self.device))
         return out
 
     # ------------------------------------------------------------------------------------------
