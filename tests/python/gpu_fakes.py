@@ -10,6 +10,8 @@
   and counts the chunks in flight.
 * :class:`FakeDeviceArray` is a numpy array that says it lives on a CUDA device (DLPack's device
   type 2), for the code paths that look at where rows live.
+* :class:`SharedFile` is a shared mapping of a file of our own in ``/dev/shm`` (a segment the test
+  can unmap behind the registry's back), :func:`small_loan` a loan of ``rows`` targets.
 
 Used by tests/python and tests/torch (whose conftest puts this directory on ``sys.path``).
 These fakes only stand in for the driver; the real registration and copies are tested on a GPU
@@ -18,6 +20,9 @@ These fakes only stand in for the driver; the real registration and copies are t
 
 from __future__ import annotations
 
+import mmap
+import os
+import uuid
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -162,3 +167,28 @@ class FakeBinding:
         while stream.queue:
             dst, src, _ = stream.queue.pop(0)
             np.copyto(dst, src)
+
+
+class SharedFile:
+    """A shared mapping of a new file in ``/dev/shm`` as float32 rows; ``close`` unmaps it."""
+
+    def __init__(self, nbytes: int, width: int = 256) -> None:
+        self.path = f"/dev/shm/amf-pytest-gpu-{os.getpid()}-{uuid.uuid4().hex[:8]}"
+        fd = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_EXCL, 0o600)
+        try:
+            os.ftruncate(fd, nbytes)
+            self.map = mmap.mmap(fd, nbytes)
+        finally:
+            os.close(fd)
+        self.view = np.frombuffer(self.map, np.float32).reshape(-1, width)
+
+    def close(self) -> None:
+        """Unmap and remove the file (drop every view of it first)."""
+        del self.view
+        self.map.close()
+        os.unlink(self.path)
+
+
+def small_loan(client: Any, rows: int, dim: int) -> Any:
+    """Loan a request of ``rows`` targets (and 8 candidates in 2 blocks of 2 tasks)."""
+    return client.loan(n_targets=rows, n_candidates=8, dim=dim, n_blocks=2, n_tasks=2)

@@ -17,13 +17,9 @@ import pytest
 from amf_selector.gpu import PinnedCopy, PinnedSegments, pinned_copy
 from amf_selector.jax import Embedder
 from amf_selector.jax.embeddings import init_dense_gaussian_head
-from gpu_fakes import CountingRegistrar, FakeBinding, FakeDeviceArray
+from gpu_fakes import CountingRegistrar, FakeBinding, FakeDeviceArray, small_loan
 
 POISON = np.float32(np.nan)
-
-
-def _loan(client, rows, dim):
-    return client.loan(n_targets=rows, n_candidates=8, dim=dim, n_blocks=2, n_tasks=2)
 
 
 @pytest.fixture
@@ -45,7 +41,7 @@ def _chunks(rng, n, d, chunk):
 def test_async_chunks_land_byte_for_byte_split_at_every_cell(client, tiny_cells, n, d, chunk):
     rng = np.random.default_rng(n + d)
     binding = FakeBinding()
-    with _loan(client, n, d) as req:
+    with small_loan(client, n, d) as req:
         out = req.targets
         out.fill(POISON)
         copy = PinnedCopy(out, segments=tiny_cells, binding=binding)
@@ -69,7 +65,7 @@ def test_async_chunks_land_byte_for_byte_split_at_every_cell(client, tiny_cells,
 
 def test_close_waits_for_the_copy_in_flight_when_the_producer_fails(client, tiny_cells):
     binding = FakeBinding()
-    with _loan(client, 300, 16) as req:
+    with small_loan(client, 300, 16) as req:
         out = req.targets
         out.fill(POISON)
         copy = PinnedCopy(out, segments=tiny_cells, binding=binding)
@@ -105,7 +101,7 @@ def test_a_driver_that_refuses_gives_the_plain_copy_and_its_message(client, capl
     caplog.set_level(logging.WARNING, logger="amf_selector.gpu")
     binding = FakeBinding(CountingRegistrar(refuse="operation not permitted (cudaError 800)"))
     segments = PinnedSegments(unmap_hook=False)
-    with _loan(client, 64, 8) as req:
+    with small_loan(client, 64, 8) as req:
         copy = PinnedCopy(req.targets, segments=segments, binding=binding)
         rows = np.random.default_rng(0).standard_normal((64, 8)).astype(np.float32)
         copy(0, 64, FakeDeviceArray(rows))
@@ -192,7 +188,7 @@ def test_jax_write_embeddings_through_the_async_path_equals_the_plain_path(clien
     d = embedder.dim(params, (obs.shape[1],))
     plain = np.full((obs.shape[0], d), POISON, np.float32)
     embedder.write(params, obs, plain, pinned=False)
-    with _loan(client, obs.shape[0], d) as req:
+    with small_loan(client, obs.shape[0], d) as req:
         req.targets.fill(POISON)
         embedder.write(params, obs, req.targets)
         np.testing.assert_array_equal(req.targets, plain)
@@ -215,7 +211,7 @@ def test_jax_write_embeddings_waits_for_its_copies_when_a_chunk_fails(client, fa
 
     from amf_selector.jax.embeddings import write_embeddings
 
-    with _loan(client, obs.shape[0], d) as req:
+    with small_loan(client, obs.shape[0], d) as req:
         req.targets.fill(POISON)
         with pytest.raises(KeyboardInterrupt):
             write_embeddings(failing, params, obs, req.targets, chunk_rows=64)

@@ -20,7 +20,7 @@ import pytest
 import amf_selector
 from amf_selector.gpu import CELL_BYTES, NotPinnable, PinnedSegments, read_maps, still_mapped
 from amf_selector.gpu.maps import find_mapping, parse_maps
-from gpu_fakes import CountingRegistrar
+from gpu_fakes import CountingRegistrar, SharedFile, small_loan
 
 MAPS_TEXT = """\
 00400000-00452000 r-xp 00000000 08:02 173521      /usr/bin/dbus-daemon
@@ -47,7 +47,7 @@ def test_maps_lines_are_parsed_with_their_extent_sharing_and_path():
 
 
 def _loan(client, rows=1000, dim=512):
-    return client.loan(n_targets=rows, n_candidates=8, dim=dim, n_blocks=2, n_tasks=2)
+    return small_loan(client, rows, dim)
 
 
 def test_a_loan_lies_in_a_shared_file_mapping_in_dev_shm_that_unmaps_on_close(selector):
@@ -145,27 +145,8 @@ def test_memory_outside_shared_segments_is_refused_with_the_reason(tmp_path):
     assert registrar.calls == [] and segments.mappings == []
 
 
-class _SharedFile:
-    """A shared mapping of a file in /dev/shm of our own (unmapped and removed by close)."""
-
-    def __init__(self, nbytes: int) -> None:
-        self.path = f"/dev/shm/amf-pytest-gpu-{os.getpid()}-{uuid.uuid4().hex[:8]}"
-        fd = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_EXCL, 0o600)
-        try:
-            os.ftruncate(fd, nbytes)
-            self.map = mmap.mmap(fd, nbytes)
-        finally:
-            os.close(fd)
-        self.view = np.frombuffer(self.map, np.float32).reshape(-1, 256)
-
-    def close(self) -> None:
-        del self.view
-        self.map.close()
-        os.unlink(self.path)
-
-
 def test_the_pinning_budget_and_a_refusing_driver_give_reasons_and_register_nothing():
-    shm = _SharedFile(8 << 20)
+    shm = SharedFile(8 << 20)
     try:
         registrar = CountingRegistrar()
         small = PinnedSegments(cell_bytes=1 << 20, max_pinned_bytes=4 << 20, unmap_hook=False)
@@ -190,7 +171,7 @@ def test_the_pinning_budget_and_a_refusing_driver_give_reasons_and_register_noth
 
 
 def test_an_interrupt_during_registration_leaves_nothing_registered():
-    shm = _SharedFile(4 << 20)
+    shm = SharedFile(4 << 20)
     try:
         registrar = CountingRegistrar(interrupt_after_register=True)
         segments = PinnedSegments(cell_bytes=1 << 20, unmap_hook=False)
@@ -208,7 +189,7 @@ def test_an_interrupt_during_registration_leaves_nothing_registered():
 
 
 def test_a_segment_unmapped_behind_the_registry_is_unregistered_before_the_next_write():
-    old, new = _SharedFile(2 << 20), _SharedFile(2 << 20)
+    old, new = SharedFile(2 << 20), SharedFile(2 << 20)
     try:
         registrar = CountingRegistrar()
         segments = PinnedSegments(unmap_hook=False)
@@ -231,7 +212,7 @@ def test_process_exit_unregisters_what_the_process_registry_registered(selector)
         sys.path.insert(0, {os.path.dirname(__file__)!r})
         import amf_selector
         from amf_selector.gpu import pinned_segments
-        from gpu_fakes import CountingRegistrar
+        from gpu_fakes import CountingRegistrar, SharedFile, small_loan
 
         class Loud(CountingRegistrar):
             def unregister(self, ptr):

@@ -188,3 +188,29 @@ def assert_gram_close(got: torch.Tensor | np.ndarray, ref: np.ndarray, rtol: flo
     err = np.max(np.abs(gram - gram_ref)) / scale
     assert err <= rtol, f"Gram matrix relative error {err:.3g} > {rtol:g}"
     np.testing.assert_allclose(e, ref, rtol=1e-4, atol=1e-5 * np.max(np.abs(ref)))
+
+
+class Interrupting(nn.Module):
+    """Wraps a policy; its forward raises ``error`` at call ``at_call`` (0: never).
+
+    ``error=NonFiniteEmbeddingError`` makes that call's output infinite instead, so that the
+    embedder itself raises on the chunk.
+    """
+
+    def __init__(
+        self, policy: nn.Module, at_call: int, error: type[BaseException] = KeyboardInterrupt
+    ) -> None:
+        super().__init__()
+        self.policy = policy
+        self.at_call = at_call
+        self.error = error
+        self.calls = 0
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        """Return the policy's output (or fail as planned)."""
+        self.calls += 1
+        if self.calls == self.at_call:
+            if self.error.__name__ == "NonFiniteEmbeddingError":
+                return self.policy(obs) * torch.inf
+            raise self.error
+        return self.policy(obs)

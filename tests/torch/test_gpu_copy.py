@@ -8,19 +8,17 @@ python/amf_selector/gpu/README.md for the command).
 from __future__ import annotations
 
 import logging
-import mmap
-import os
-import uuid
 
 import numpy as np
 import pytest
 import torch
+from gpu_fakes import SharedFile, small_loan
 
 import amf_selector
 from amf_selector.gpu import PinnedCopy, PinnedSegments, TorchBinding
 from amf_selector.gpu.bindings import TorchRegistrar
 from amf_selector.torch import Embedder
-from policies import gaussian_mlp
+from policies import Interrupting, gaussian_mlp
 
 pytestmark = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
 
@@ -54,10 +52,6 @@ class CountedBinding(TorchBinding):
         self.registrar = CountedTorchRegistrar()
 
 
-def _loan(client, rows, dim):
-    return client.loan(n_targets=rows, n_candidates=8, dim=dim, n_blocks=2, n_tasks=2)
-
-
 def _embedder(chunk_rows=1000, **kw):
     policy = gaussian_mlp(seed=3, obs=6, hidden=64, **kw).cuda()
     return Embedder(policy, "4", chunk_rows=chunk_rows)
@@ -72,7 +66,7 @@ def test_a_registered_loan_gets_the_plain_copys_bytes_and_is_unregistered_on_clo
     d = embedder.dim()
     try:
         client = amf_selector.Client(selector, max_request_bytes=64 << 20)
-        with _loan(client, 5000, d) as req:
+        with small_loan(client, 5000, d) as req:
             req.targets.fill(POISON)
             copy = PinnedCopy(req.targets, segments=segments, binding=binding)
             embedder.write(obs, out=req.targets, copy=copy)
@@ -83,7 +77,7 @@ def test_a_registered_loan_gets_the_plain_copys_bytes_and_is_unregistered_on_clo
         assert first >= 1
         for _ in range(3):  # the next requests land in the registered segment
             obs = torch.randn(5000, 6, device="cuda")
-            with _loan(client, 5000, d) as req:
+            with small_loan(client, 5000, d) as req:
                 req.targets.fill(POISON)
                 copy = PinnedCopy(req.targets, segments=segments, binding=binding)
                 embedder.write(obs, out=req.targets, copy=copy)
@@ -100,7 +94,7 @@ def test_the_default_copy_of_a_cuda_embedder_is_the_registered_one(client):
     embedder = _embedder(chunk_rows=512)
     obs = torch.randn(3000, 6, device="cuda")
     want = embedder(obs).cpu().numpy()
-    with _loan(client, 3000, embedder.dim()) as req:
+    with small_loan(client, 3000, embedder.dim()) as req:
         req.targets.fill(POISON)
         embedder.write(obs, out=req.targets)  # default_copy -> PinnedCopy
         np.testing.assert_array_equal(req.targets, want)
@@ -120,25 +114,11 @@ def test_a_plain_numpy_out_on_cuda_falls_back_with_the_same_bytes(caplog):
     assert not torch.from_numpy(out).is_pinned()
 
 
-class _InterruptAt(torch.nn.Module):
-    def __init__(self, policy: torch.nn.Module, at_call: int) -> None:
-        super().__init__()
-        self.policy = policy
-        self.at_call = at_call
-        self.calls = 0
-
-    def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        self.calls += 1
-        if self.calls == self.at_call:
-            raise KeyboardInterrupt
-        return self.policy(obs)
-
-
 def test_an_interrupted_write_leaves_no_copy_in_flight(client):
-    model = _InterruptAt(gaussian_mlp(seed=4, obs=6, hidden=64).cuda(), at_call=3)
+    model = Interrupting(gaussian_mlp(seed=4, obs=6, hidden=64).cuda(), at_call=3)
     embedder = Embedder(model, "policy.4", chunk_rows=1000)
     obs = torch.randn(4000, 6, device="cuda")
-    with _loan(client, 4000, embedder.dim()) as req:
+    with small_loan(client, 4000, embedder.dim()) as req:
         req.targets.fill(POISON)
         copy = PinnedCopy(req.targets)
         with pytest.raises(KeyboardInterrupt):
@@ -156,29 +136,12 @@ def test_the_cupy_binding_copies_torch_rows_too(client):
     embedder = _embedder(chunk_rows=800)
     obs = torch.randn(3000, 6, device="cuda")
     want = embedder(obs).cpu().numpy()
-    with _loan(client, 3000, embedder.dim()) as req:
+    with small_loan(client, 3000, embedder.dim()) as req:
         req.targets.fill(POISON)
         copy = PinnedCopy(req.targets, binding="cupy")
         embedder.write(obs, out=req.targets, copy=copy)
         assert copy.mode == "pinned", copy.fallback_reason
         np.testing.assert_array_equal(req.targets, want)
-
-
-class _ShmFile:
-    def __init__(self, nbytes: int) -> None:
-        self.path = f"/dev/shm/amf-pytest-gpu-{os.getpid()}-{uuid.uuid4().hex[:8]}"
-        fd = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_EXCL, 0o600)
-        try:
-            os.ftruncate(fd, nbytes)
-            self.map = mmap.mmap(fd, nbytes)
-        finally:
-            os.close(fd)
-        self.view = np.frombuffer(self.map, np.float32).reshape(-1, 1024)
-
-    def close(self) -> None:
-        del self.view
-        self.map.close()
-        os.unlink(self.path)
 
 
 def test_a_segment_replaced_at_the_same_addresses_gets_the_copies_not_the_old_pages(caplog):
@@ -189,7 +152,7 @@ def test_a_segment_replaced_at_the_same_addresses_gets_the_copies_not_the_old_pa
     rows = torch.randn(2048, 1024, device="cuda")
     try:
         for round_ in range(3):
-            shm = _ShmFile(8 << 20)
+            shm = SharedFile(8 << 20, width=1024)
             try:
                 shm.view.fill(POISON)
                 copy = PinnedCopy(shm.view, segments=segments, binding=binding)

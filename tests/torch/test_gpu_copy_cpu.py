@@ -12,18 +12,14 @@ import logging
 import numpy as np
 import pytest
 import torch
-from gpu_fakes import CountingRegistrar, FakeBinding, FakeDeviceArray
+from gpu_fakes import CountingRegistrar, FakeBinding, FakeDeviceArray, small_loan
 
 import amf_selector
 from amf_selector.gpu import PinnedCopy, PinnedSegments
 from amf_selector.torch import Embedder, HostCopy, NonFiniteEmbeddingError, default_copy
-from policies import gaussian_mlp
+from policies import Interrupting, gaussian_mlp
 
 POISON = float("nan")
-
-
-def _loan(client, rows, dim):
-    return client.loan(n_targets=rows, n_candidates=8, dim=dim, n_blocks=2, n_tasks=2)
 
 
 @pytest.fixture
@@ -48,7 +44,7 @@ def test_chunked_async_write_equals_the_plain_write(client, page_cells, chunk_ro
     plain = np.full((333, d), POISON, np.float32)
     embedder.write(obs, out=plain)  # HostCopy
     binding = FakeBinding()
-    with _loan(client, 333, d) as req:
+    with small_loan(client, 333, d) as req:
         req.targets.fill(POISON)
         copy = PinnedCopy(req.targets, segments=page_cells, binding=binding)
         embedder.write(obs, out=req.targets, copy=copy)
@@ -59,36 +55,17 @@ def test_chunked_async_write_equals_the_plain_write(client, page_cells, chunk_ro
     assert binding.producer_waits == -(-333 // chunk_rows) and not binding.stream.queue
 
 
-class _Interrupting(torch.nn.Module):
-    """Wraps a policy; its forward raises at the given call (a Ctrl-C, a NaN-producing batch)."""
-
-    def __init__(self, policy: torch.nn.Module, at_call: int, error: type[BaseException]):
-        super().__init__()
-        self.policy = policy
-        self.at_call = at_call
-        self.error = error
-        self.calls = 0
-
-    def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        self.calls += 1
-        if self.calls == self.at_call:
-            if self.error is NonFiniteEmbeddingError:
-                return self.policy(obs) * torch.inf  # the embedder raises on the chunk
-            raise self.error
-        return self.policy(obs)
-
-
 @pytest.mark.parametrize("error", [KeyboardInterrupt, RuntimeError, NonFiniteEmbeddingError])
 def test_every_exit_path_of_a_write_leaves_no_copy_in_flight_and_keeps_serving(selector, error):
     registrar = CountingRegistrar()
     segments = PinnedSegments(cell_bytes=4096)  # released by the client's close (unmap hook)
-    model = _Interrupting(gaussian_mlp(seed=2), at_call=3, error=error)
+    model = Interrupting(gaussian_mlp(seed=2), at_call=3, error=error)
     embedder = Embedder(model, "policy.4", chunk_rows=50)
     obs = torch.randn(200, 6)
     d = embedder.dim()
     try:
         client = amf_selector.Client(selector)
-        with _loan(client, 200, d) as req:
+        with small_loan(client, 200, d) as req:
             req.targets.fill(POISON)
             binding = FakeBinding(registrar)
             with pytest.raises(error):
