@@ -26,7 +26,7 @@ Median of ``--repeats`` runs after one warm-up. Target: ``registered`` >= 80% of
 Needs torch with CUDA, the selector binary (``AMF_SELECTOR_BIN``) and iceoryx2; JAX and CuPy
 are optional (their rows are skipped). On the device machine::
 
-    python benches/gpu_copy.py --out benches/results/gpu_copy_h100.json
+    AMF_SELECTOR_BIN=... AMF_WHEELS=... bash benches/gpu_copy.sh   # bench + GPU tests
 """
 
 from __future__ import annotations
