@@ -15,7 +15,8 @@ import torch
 from gpu_fakes import CountingRegistrar, FakeBinding, FakeDeviceArray, small_loan
 
 import amf_selector
-from amf_selector.gpu import PinnedCopy, PinnedSegments
+from amf_selector.gpu import PinnedCopy, PinnedSegments, RegistrationRefused
+from amf_selector.gpu.bindings import TorchRegistrar
 from amf_selector.torch import Embedder, HostCopy, NonFiniteEmbeddingError, default_copy
 from policies import Interrupting, gaussian_mlp
 
@@ -110,3 +111,32 @@ def test_torch_without_a_gpu_falls_back_saying_why(caplog, monkeypatch):
     assert copy.mode == "plain" and "sees no CUDA device" in copy.fallback_reason
     np.testing.assert_array_equal(out, rows)
     assert any("sees no CUDA device" in r.getMessage() for r in caplog.records)
+
+
+class _RefusingCudart:
+    """torch 2.11's ``cudart()`` surface (no ``cudaGetLastError``), refusing every call."""
+
+    def __init__(self) -> None:
+        self.calls: list[str] = []
+
+    def cudaHostRegister(self, ptr: int, nbytes: int, flags: int) -> int:  # noqa: N802
+        self.calls.append("register")
+        return 712  # cudaErrorHostMemoryAlreadyRegistered
+
+    def cudaHostUnregister(self, ptr: int) -> int:  # noqa: N802
+        self.calls.append("unregister")
+        return 713  # cudaErrorHostMemoryNotRegistered
+
+    def cudaGetErrorString(self, err: int) -> str:  # noqa: N802
+        return f"error {err}"
+
+
+def test_a_torch_refusal_is_a_registration_refused_even_without_cuda_get_last_error():
+    registrar = object.__new__(TorchRegistrar)  # no CUDA here: skip torch.cuda.cudart()
+    registrar._cudart = _RefusingCudart()
+    registrar._cuda_major = "13"
+    with pytest.raises(RegistrationRefused, match=r"cudaHostRegister: error 712 \(cudaError 712\)"):
+        registrar.register(4096, 4096)
+    with pytest.raises(RegistrationRefused, match="cudaHostUnregister: error 713"):
+        registrar.unregister(4096)
+    assert registrar._cudart.calls == ["register", "unregister"]

@@ -20,6 +20,7 @@ segment registered through one binding serves copies through the other.
 
 from __future__ import annotations
 
+import os
 from typing import Any, Protocol
 
 import numpy as np
@@ -97,13 +98,34 @@ class TorchRegistrar:
         import torch
 
         self._cudart = torch.cuda.cudart()
+        self._cuda_major = (torch.version.cuda or "").split(".")[0]
 
     def _check(self, err: Any, call: str) -> None:
         if int(err) != 0:
-            message = self._cudart.cudaGetErrorString(err)
-            # Clear the runtime's last error, or torch's next kernel-launch check reports it.
-            self._cudart.cudaGetLastError()
+            try:
+                message = self._cudart.cudaGetErrorString(err)
+            except Exception:  # a binding without it: the code alone still says what failed
+                message = "CUDA error"
+            self._clear_last_error()
             raise RegistrationRefused(f"{call}: {message} (cudaError {int(err)})")
+
+    def _clear_last_error(self) -> None:
+        """Reset the runtime's last error, or torch's next kernel-launch check reports it.
+
+        torch's ``cudart()`` module binds no ``cudaGetLastError`` (torch 2.11); the runtime
+        library torch already loaded is asked directly (``RTLD_NOLOAD``: never a second copy of
+        it, whose error state would be another one). Best effort: nothing is raised here.
+        """
+        clear = getattr(self._cudart, "cudaGetLastError", None)
+        try:
+            if clear is None:
+                import ctypes
+
+                mode = os.RTLD_NOLOAD | os.RTLD_LAZY
+                clear = ctypes.CDLL(f"libcudart.so.{self._cuda_major}", mode=mode).cudaGetLastError
+            clear()
+        except Exception:
+            pass
 
     def register(self, ptr: int, nbytes: int) -> None:
         """Page-lock a range (portable)."""
