@@ -39,12 +39,14 @@ from .errors import (
 from .npz import load_request, save_request
 from .process import default_selector_binary, selector_process
 from .result import Ranking, Sampling, TaskDiagnostics, load_ranking
+from .space import EmbeddingSpace, common_space
 from .wire import Kernel, Objective
 
 __version__ = "0.1.0"
 
 __all__ = [
     "Client",
+    "EmbeddingSpace",
     "Kernel",
     "Objective",
     "ProtocolError",
@@ -60,6 +62,7 @@ __all__ = [
     "SelectorTimeout",
     "TaskDiagnostics",
     "__version__",
+    "common_space",
     "load_ranking",
     "load_request",
     "save_request",

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import ctypes
+import dataclasses
 import os
 import stat
 import threading
@@ -16,6 +17,7 @@ import numpy as np
 from . import _encoding as enc
 from .errors import RequestRejected, SelectorError, SelectorNotRunning, SelectorTimeout
 from .result import Ranking
+from .space import EmbeddingSpace
 from .wire import (
     DEFAULT_INSTANCE,
     PAYLOAD_WORD_BYTES,
@@ -436,6 +438,7 @@ class Client:
         batch_size: int = 1,
         seed: int = 0,
         n_tasks: int | None = None,
+        embedding_space: EmbeddingSpace | None = None,
     ) -> Ranking:
         """Rank tasks by how much a demonstration of each would help (DESIGN.md section 3).
 
@@ -477,6 +480,10 @@ class Client:
         n_tasks : int, optional
             Number of tasks T; default ``len(task_counts)`` if given, else 1 + the largest
             task id in ``block_task`` and ``target_tasks``.
+        embedding_space : EmbeddingSpace, optional
+            The space of the rows (``embedder.space``; :func:`amf_selector.space.common_space`
+            of several embedders): its width is checked against the rows' and it is echoed
+            in the answer (``Ranking.embedding_space``).
 
         Returns
         -------
@@ -521,7 +528,8 @@ class Client:
             seed=seed,
             n_tasks=enc.default_n_tasks(arrays) if n_tasks is None else n_tasks,
         )
-        return self._request(arrays, params, Kind.RANK)
+        _check_space(embedding_space, arrays["targets"].shape[-1])
+        return _with_space(self._request(arrays, params, Kind.RANK), embedding_space)
 
     def _request(
         self,
@@ -651,6 +659,7 @@ class Client:
         seed: int = 0,
         temperature: float = 1.0,
         max_proxies: int = 0,
+        embedding_space: EmbeddingSpace | None = None,
     ) -> Ranking:
         """Rank tasks from a pool of trajectories; the selector computes the importance weights.
 
@@ -691,6 +700,8 @@ class Client:
         max_proxies : int, optional
             Proxy blocks kept per task, the heaviest first (ties: the smaller trajectory id);
             0 (default) keeps all.
+        embedding_space : EmbeddingSpace, optional
+            As in :meth:`rank` (checked against ``pool_embeddings``' width).
 
         Returns
         -------
@@ -731,7 +742,8 @@ class Client:
             temperature=temperature,
             max_proxies=max_proxies,
         )
-        return self._request(arrays, params, Kind.POOL)
+        _check_space(embedding_space, arrays["pool_embeddings"].shape[-1])
+        return _with_space(self._request(arrays, params, Kind.POOL), embedding_space)
 
     def rank_gp(
         self,
@@ -1044,6 +1056,7 @@ class RequestLoan:
         batch_size: int = 1,
         seed: int = 0,
         n_tasks: int | None = None,
+        embedding_space: EmbeddingSpace | None = None,
     ) -> Ranking:
         """Send the request and wait for the answer; the loan is released either way.
 
@@ -1065,12 +1078,13 @@ class RequestLoan:
             seed=seed,
             n_tasks=self._n_tasks if n_tasks is None else n_tasks,
         )
+        _check_space(embedding_space, self._dim)
         client = self._client
         with client._lock:
             client._check_open()
             uninit = self._finish()
             ranking: Ranking = client._send(uninit, self._layout, params)
-            return ranking
+            return _with_space(ranking, embedding_space)
 
     def release(self) -> None:
         """Give the loaned memory back without sending (idempotent)."""
@@ -1249,6 +1263,27 @@ class Session:
             f"Session(id={self.session_id:#x}, d={self.dim}, rows={self.rows}, "
             f"kappa={self.kappa:.6g}, {state})"
         )
+
+
+def _check_space(space: EmbeddingSpace | None, dim: int) -> None:
+    """Check an ``embedding_space=`` argument against the width of the request's rows."""
+    if space is None:
+        return
+    if not isinstance(space, EmbeddingSpace):
+        raise TypeError(
+            f"embedding_space must be an amf_selector.space.EmbeddingSpace (embedder.space); "
+            f"got {type(space).__name__}"
+        )
+    if space.dim != dim:
+        raise ValueError(
+            f"embedding_space has width {space.dim} ({space.describe()}) but the request's "
+            f"rows have width {dim}"
+        )
+
+
+def _with_space(ranking: Ranking, space: EmbeddingSpace | None) -> Ranking:
+    """Return the ranking with the space it was computed in (``Ranking.embedding_space``)."""
+    return ranking if space is None else dataclasses.replace(ranking, embedding_space=space)
 
 
 def _default_shm_dir() -> str:

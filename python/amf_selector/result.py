@@ -10,6 +10,8 @@ from typing import Any
 
 import numpy as np
 
+from .space import EmbeddingSpace
+
 __all__ = ["Ranking", "Sampling", "TaskDiagnostics", "load_ranking"]
 
 
@@ -118,6 +120,10 @@ class Ranking:
         None for other kinds.
     sampling : Sampling or None
         Sampled rankings only: sample size, standard errors, top-pick confidence.
+    embedding_space : EmbeddingSpace or None
+        The space the rows were embedded in (parameters, sketch width k and seed), when the
+        request passed ``embedding_space=`` (:mod:`amf_selector.space`). Recorded on the
+        client side: the selector never sees it.
     """
 
     tasks: np.ndarray
@@ -130,6 +136,7 @@ class Ranking:
     kernel_residual: float = math.nan
     feature_rank: int | None = None
     sampling: Sampling | None = None
+    embedding_space: EmbeddingSpace | None = None
 
     @property
     def ranking(self) -> list[tuple[int, float]]:
@@ -201,6 +208,8 @@ class Ranking:
             lines.append(
                 f"kernel features: rank {self.feature_rank}, residual {self.kernel_residual:.3g}"
             )
+        if self.embedding_space is not None:
+            lines.append(f"embeddings: {self.embedding_space.describe()}")
         if self.timings:
             parts = ", ".join(f"{k} {v * 1e3:.3f} ms" for k, v in self.timings.items())
             lines.append(f"timings: {parts} (mode {self.mode})")
@@ -230,6 +239,8 @@ class Ranking:
             extra["feature_rank"] = self.feature_rank
         if self.sampling is not None:
             extra["sampling"] = self.sampling.to_dict()
+        if self.embedding_space is not None:
+            extra["embedding_space"] = self.embedding_space.to_dict()
         return {
             "ranking": [{"task": t, "score": s} for t, s in self.ranking],
             "picks": self.picks.tolist(),
@@ -288,6 +299,9 @@ class Ranking:
             kernel_residual=_from_json_float(data.get("kernel_residual")),
             feature_rank=None if data.get("feature_rank") is None else int(data["feature_rank"]),
             sampling=None if data.get("sampling") is None else Sampling.from_dict(data["sampling"]),
+            embedding_space=None
+            if data.get("embedding_space") is None
+            else EmbeddingSpace(**data["embedding_space"]),
         )
 
 
