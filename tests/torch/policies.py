@@ -128,23 +128,34 @@ class ChunkPolicy(nn.Module):
 
 def per_sample_reference(
     model: nn.Module,
-    head_name: str,
+    head_name: str | None,
     rows: int,
     forward: Callable[[nn.Module, int], object],
     loss_of_row: Callable[[object, int], torch.Tensor],
+    params: Callable[[str, nn.Parameter], bool] | None = None,
 ) -> np.ndarray:
     """One ``torch.autograd.grad`` per row of a float64 copy of the model.
 
     ``forward(model64, i)`` runs the float64 model on row i alone (a batch of one);
-    ``loss_of_row(output, i)`` is that row's scalar loss. Returns float64 ``(rows, d)``.
+    ``loss_of_row(output, i)`` is that row's scalar loss. The gradient is w.r.t. the head's
+    parameters, or, with ``params``, w.r.t. the parameters ``(name, p)`` of the model for which
+    ``params(name, p)`` is true, in ``named_parameters`` order. Returns float64 ``(rows, d)``.
     """
     model64 = copy.deepcopy(model).double()
-    params = list(model64.get_submodule(head_name).parameters())
+    if params is None:
+        assert head_name is not None
+        chosen = list(model64.get_submodule(head_name).parameters())
+    else:
+        chosen = [p for n, p in model64.named_parameters() if params(n, p)]
+    params_ = [p.requires_grad_(True) for p in chosen]
     out = []
     for i in range(rows):
         loss = loss_of_row(forward(model64, i), i)
-        grads = torch.autograd.grad(loss, params)
-        out.append(torch.cat([g.reshape(-1) for g in grads]).numpy())
+        grads = torch.autograd.grad(loss, params_, allow_unused=True)
+        flat = [
+            torch.zeros_like(p) if g is None else g for g, p in zip(grads, params_, strict=True)
+        ]
+        out.append(torch.cat([g.reshape(-1) for g in flat]).detach().numpy())
     return np.stack(out)
 
 

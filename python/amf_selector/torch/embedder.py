@@ -24,7 +24,7 @@ order, each flattened row-major; for ``nn.Linear`` that is ``weight`` (``[out, i
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from functools import partial
 from typing import Any, Literal
@@ -34,19 +34,25 @@ import torch
 from torch import nn
 from torch.func import functional_call, grad, vmap
 
+from ..space import EmbeddingSpace
 from .batch import check_device, count_rows, slice_rows
 from .chunks import ChunkCopy, HostCopy, TensorCopy, check_out, write_chunks
 from .head import HeadCapture, resolve_head
 from .losses import LABELS, CallableLoss, Loss, element_weights, resolve_loss
 from .noise import row_noise
+from .params import PARAMS, select_parameters
+from .pergrad import ParamGradients, plan_gradients
+from .sketch import CountSketch
 
 __all__ = ["EMBEDDINGS", "METHODS", "Embedder", "NonFiniteEmbeddingError"]
 
 EmbeddingKind = Literal["loss_gradient", "features", "output_gradient"]
 #: Kinds of embedding (the JAX side's names).
 EMBEDDINGS: tuple[str, ...] = ("loss_gradient", "features", "output_gradient")
-#: How a loss gradient is computed.
-METHODS: tuple[str, ...] = ("auto", "closed_form", "vmap_grad")
+#: How a loss gradient is computed (``loop``: per-row autograd, for ``params`` beyond "last").
+METHODS: tuple[str, ...] = ("auto", "closed_form", "vmap_grad", "loop")
+#: Default bound on the per-sample gradients held at once (:mod:`~amf_selector.torch.pergrad`).
+MAX_GRAD_BYTES = 2**30
 #: Non-finite rows named in an error message.
 _ROWS_SHOWN = 8
 
@@ -89,9 +95,10 @@ class Embedder:
         on a batch (every tensor in the inputs, also inside dicts, lists and tuples, has one
         row per state on dim 0; other values are passed unchanged). Rows must be independent
         (put the model in ``eval()`` mode: the embedder does not change it).
-    head : torch.nn.Module or str
+    head : torch.nn.Module or str or None
         The last layer (a submodule of ``model``, called once per forward) or its dotted name
-        (``"4"`` in an ``nn.Sequential``, ``"model.action_head"``).
+        (``"4"`` in an ``nn.Sequential``, ``"model.action_head"``). May be None when
+        ``params`` is not ``"last"`` and the loss does not see the head's output.
     loss : str, loss object or callable, optional
         ``"gaussian_nll"`` (default), ``"mse"``, ``"l1"``, an instance of
         :class:`~amf_selector.torch.GaussianNLL`, :class:`~amf_selector.torch.MSE` or
@@ -105,15 +112,30 @@ class Embedder:
         ``loss_gradient`` (default): the gradient w.r.t. the head's parameters;
         ``features``: the head's input ``x``, flattened; ``output_gradient``: the gradient
         w.r.t. the head's output ``z``, flattened.
-    method : {"auto", "closed_form", "vmap_grad"}, optional
+    method : {"auto", "closed_form", "vmap_grad", "loop"}, optional
         ``auto`` (default): the closed form for ``nn.Linear`` heads, ``torch.func.vmap(grad)``
-        for others; ``vmap_grad`` works for every head.
+        for others; ``vmap_grad`` works for every head. With ``params`` beyond ``"last"``:
+        ``vmap_grad`` (``auto``) over the whole model, or ``loop``, one ``autograd.grad`` per
+        row (any model, e.g. one calling ``.item()`` in its forward).
     output : "model", "head" or callable, optional
         What the loss sees: ``"model"`` (default) the model's return value, ``"head"`` the
         head's output ``z``, or ``output(model_return) -> prediction`` (e.g. ``lambda r:
         r[0]`` for a model returning ``(actions, extras)``).
     chunk_rows : int, optional
         Rows per forward in :meth:`write` and :meth:`__call__` (default 4096).
+    params : {"last", "trainable", "all"} or list of str, optional
+        What a loss-gradient embedding differentiates (:mod:`~amf_selector.torch.params`):
+        the head (``"last"``, default), every parameter with ``requires_grad`` (LoRA / PEFT
+        adapters), every parameter, or the named parameters and modules.
+    sketch : int, optional
+        Width k of a seeded CountSketch of the rows (:mod:`amf_selector.countsketch`):
+        unbiased inner products, variance ``(|a|^2 |b|^2 + <a, b>^2 - 2 sum a_j^2 b_j^2) / k``.
+        Default None: exact rows of width D.
+    sketch_seed : int, optional
+        Seed of the sketch (default 0): the same for every embedder of one ranking.
+    max_grad_bytes : int, optional
+        Bound on the per-sample gradients held at once (default 1 GiB; see
+        :mod:`~amf_selector.torch.pergrad`).
 
     Examples
     --------
@@ -123,12 +145,13 @@ class Embedder:
     >>> embedder.write(obs, out=req.targets)                     # into a loaned view
     >>> embedder_demo = Embedder(policy, "2", label="demo")
     >>> embedder_demo.write(demo_obs, actions=demo_actions, out=req.conditioning)
+    >>> deep = Embedder(policy, params="all", sketch=1024, sketch_seed=7)  # f32[n, 1024]
     """
 
     def __init__(
         self,
         model: nn.Module,
-        head: nn.Module | str,
+        head: nn.Module | str | None = None,
         *,
         loss: str | Loss | Callable[..., torch.Tensor] = "gaussian_nll",
         label: str | None = None,
@@ -136,9 +159,20 @@ class Embedder:
         method: str = "auto",
         output: str | Callable[[Any], Any] = "model",
         chunk_rows: int = 4096,
+        params: str | Sequence[str] = "last",
+        sketch: int | None = None,
+        sketch_seed: int = 0,
+        max_grad_bytes: int = MAX_GRAD_BYTES,
     ) -> None:
         self.model = model
-        self.head, self.head_name = resolve_head(model, head)
+        deep = _beyond_last(params)
+        if head is None and (not deep or output == "head" or embedding != "loss_gradient"):
+            raise ValueError(
+                "head is required: the last layer (a submodule of model or its dotted name) "
+                "for params='last' (the default), output='head' or embedding="
+                f"{embedding!r}"
+            )
+        self.head, self.head_name = resolve_head(model, head) if head is not None else (None, "")
         self.loss = resolve_loss(loss)
         is_callable = isinstance(self.loss, CallableLoss)
         if label is None:
@@ -157,31 +191,128 @@ class Embedder:
         if method not in METHODS:
             raise ValueError(f"method must be one of {METHODS}; got {method!r}")
         is_linear = isinstance(self.head, nn.Linear)
-        if method == "closed_form" and not is_linear:
-            raise ValueError(
-                f"method='closed_form' needs an nn.Linear head; head {self.head_name!r} is a "
-                f"{type(self.head).__name__} (use method='vmap_grad' or 'auto')"
+        if deep or method == "loop":
+            self.method = _deep_method(method, params)
+        else:
+            if method == "closed_form" and not is_linear:
+                raise ValueError(
+                    f"method='closed_form' needs an nn.Linear head; head {self.head_name!r} is "
+                    f"a {type(self.head).__name__} (use method='vmap_grad' or 'auto')"
+                )
+            self.method = (
+                ("closed_form" if is_linear else "vmap_grad") if method == "auto" else method
             )
-        self.method = ("closed_form" if is_linear else "vmap_grad") if method == "auto" else method
         if not (output in ("model", "head") or callable(output)):
             raise ValueError(f"output must be 'model', 'head' or a callable; got {output!r}")
         self.output = output
         if int(chunk_rows) < 1:
             raise ValueError(f"chunk_rows must be >= 1; got {chunk_rows}")
         self.chunk_rows = int(chunk_rows)
+        self._configure_sketch(params, sketch, sketch_seed, max_grad_bytes)
+
+    # ------------------------------------------------------------------------------------------
+    # Parameters beyond the last layer and the sketch (issue 13; amf_selector.torch.pergrad)
+
+    def _configure_sketch(
+        self, params: str | Sequence[str], k: int | None, seed: int, max_grad_bytes: int
+    ) -> None:
+        """Resolve ``params``, the sketch and the memory plan (all None on the default path)."""
+        deep = _beyond_last(params)
+        if (deep or k is not None) and self.embedding != "loss_gradient":
+            raise ValueError(
+                f"params and sketch choose and compress the parameters of a loss gradient; "
+                f"embedding={self.embedding!r} differentiates none (use 'loss_gradient')"
+            )
+        if isinstance(max_grad_bytes, bool) or not isinstance(max_grad_bytes, int):
+            raise TypeError(f"max_grad_bytes must be an int; got {max_grad_bytes!r}")
+        if max_grad_bytes < 1:
+            raise ValueError(f"max_grad_bytes must be >= 1; got {max_grad_bytes}")
+        self.max_grad_bytes = max_grad_bytes
+        self.params = params if isinstance(params, str) else tuple(params)
+        self.selection = (
+            select_parameters(self.model, self.head, params)  # type: ignore[arg-type]
+            if deep or k is not None
+            else None
+        )
+        self.sketcher = CountSketch(k, seed) if k is not None else None
+        self._deep: ParamGradients | None = None
+        if deep:
+            assert self.selection is not None
+            sel = self.selection
+            plan = plan_gradients(
+                sel.names,
+                tuple(p.numel() for p in sel.tensors),
+                sel.tensors[0].element_size(),
+                max_grad_bytes,
+                self.chunk_rows,
+            )
+            self._deep = ParamGradients(
+                self.model,
+                sel,
+                self.loss,
+                self._prediction,
+                self.head if self.output == "head" else None,
+                self._coefficients,
+                self.method,
+                plan,
+                self.sketcher,
+            )
+        elif k is not None:
+            d = self.n_parameters
+            if 4 * d > max_grad_bytes:
+                raise ValueError(
+                    f"max_grad_bytes={max_grad_bytes:,} is less than one row's last-layer "
+                    f"gradient ({d:,} elements x 4 bytes = {4 * d:,}); raise it to at least "
+                    f"{4 * d:,}"
+                )
+
+    @property
+    def space(self) -> EmbeddingSpace:
+        """The space of this embedder's rows: parameters, sketch width and seed."""
+        if self.embedding != "loss_gradient":
+            return EmbeddingSpace(params=self.embedding, n_parameters=0, layout="")
+        if self.selection is None:  # the default path: the head's parameters, exact
+            head = select_parameters(self.model, self.head, "last")  # type: ignore[arg-type]
+            return EmbeddingSpace("last", head.n_parameters, head.layout, dim=head.n_parameters)
+        sk = self.sketcher
+        return EmbeddingSpace(
+            params=self.selection.kind,
+            n_parameters=self.selection.n_parameters,
+            layout=self.selection.layout,
+            sketch=sk.kind if sk is not None else None,
+            k=sk.k if sk is not None else None,
+            seed=sk.seed if sk is not None else None,
+            dim=sk.k if sk is not None else self.selection.n_parameters,
+        )
+
+    def _sketched_last(self, rows: _Rows) -> torch.Tensor:
+        """Sketch the head's rows, a few rows at a time (at most ``max_grad_bytes`` exact)."""
+        assert self.sketcher is not None
+        d = self.n_parameters
+        step = max(1, min(self.chunk_rows, self.max_grad_bytes // (4 * d)))
+        out = torch.zeros(rows.n, self.sketcher.k, dtype=torch.float32, device=self.device)
+        for start in range(0, rows.n, step):
+            stop = min(start + step, rows.n)
+            self.sketcher.add_(out[start:stop], self._embed_last(rows.chunk(start, stop)), 0)
+        return out
 
     # ------------------------------------------------------------------------------------------
     # Public API
 
     @property
     def device(self) -> torch.device:
-        """The device of the head's parameters: every input tensor must be on it."""
+        """The device of the chosen parameters: every input tensor must be on it."""
+        if self.head is None:
+            assert self.selection is not None
+            return self.selection.tensors[0].device
         return next(self.head.parameters()).device
 
     @property
     def n_parameters(self) -> int:
-        """Number of the head's parameters: the width of a loss-gradient embedding."""
-        return sum(p.numel() for p in self.head.parameters())
+        """D, the number of differentiated parameters: the width of an unsketched row."""
+        if self.selection is not None:
+            return self.selection.n_parameters
+        return sum(p.numel() for p in self.head.parameters())  # type: ignore[union-attr]
 
     def dim(self, *inputs: Any, **kw_inputs: Any) -> int:
         """Embedding width d; for ``features`` / ``output_gradient`` one row of inputs is run.
@@ -193,7 +324,7 @@ class Embedder:
             only the first row is used).
         """
         if self.embedding == "loss_gradient":
-            return self.n_parameters
+            return self.sketcher.k if self.sketcher is not None else self.n_parameters
         inputs, kw_inputs = slice_rows((inputs, kw_inputs), 0, 1)
         return int(self(*inputs, **kw_inputs).shape[1])
 
@@ -290,7 +421,7 @@ class Embedder:
         an exception is released unsent by its ``with`` block.
         """
         batch = self._batch(inputs, kw_inputs, actions, mask, loss_inputs, seed, row_offset)
-        known = self.n_parameters if self.embedding == "loss_gradient" else None
+        known = self.dim() if self.embedding == "loss_gradient" else None
         check_out(out, batch.n, known)
         if batch.n == 0:
             return out
@@ -345,7 +476,7 @@ class Embedder:
 
     def _dim_of_empty(self) -> int:
         if self.embedding == "loss_gradient":
-            return self.n_parameters
+            return self.dim()
         raise ValueError(f"cannot tell the width of {self.embedding!r} embeddings of 0 rows")
 
     def _checked_chunk(self, batch: _Rows, start: int, stop: int) -> torch.Tensor:
@@ -364,6 +495,15 @@ class Embedder:
 
     def _embed(self, rows: _Rows) -> torch.Tensor:
         """Return the float32 embeddings of one chunk (not yet checked for finiteness)."""
+        if self._deep is not None:
+            with torch.inference_mode(False):
+                return self._deep.embed(rows)
+        if self.sketcher is not None:
+            return self._sketched_last(rows)
+        return self._embed_last(rows)
+
+    def _embed_last(self, rows: _Rows) -> torch.Tensor:
+        """Return the last layer's exact float32 rows of one chunk (the default path)."""
         n = rows.n
         need_grad = self.embedding != "features"
         capture = HeadCapture(self.head, self.head_name, grad_after=need_grad)
@@ -382,37 +522,54 @@ class Embedder:
             return _linear_closed_form(self.head, x, g)
         return _vmap_grad(self.head, x, g)
 
+    def _prediction(self, returned: Any, z: Any) -> Any:
+        """Return what the loss sees: the model's return, the head's output or a pick of it."""
+        if self.output == "head":
+            return z
+        if self.output == "model":
+            return returned
+        return self.output(returned)  # type: ignore[operator]
+
+    def _coefficients(
+        self, prediction: Any, rows: _Rows, like: torch.Tensor | None = None
+    ) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
+        """Return a named loss's terms and their weighted coefficients ``c * w`` (held fixed).
+
+        The noise and weights take the dtype and device of ``like`` (the head's output on the
+        last-layer path), else of the first term.
+        """
+        n = rows.n
+        loss = self.loss
+        assert not isinstance(loss, CallableLoss)
+        terms = loss.terms(prediction)
+        shape = terms[0].shape
+        if len(shape) == 0 or shape[0] != n:
+            raise ValueError(
+                f"the prediction has shape {tuple(shape)}; {loss.name} needs one row per "
+                f"state on dim 0 ({n} rows)"
+            )
+        like = terms[0] if like is None else like
+        dtype, device = like.dtype, like.device
+        noise = None
+        if self.label == "sampled":
+            assert rows.seed is not None
+            index = torch.arange(rows.first_row, rows.first_row + n, device=device)
+            noise = row_noise(rows.seed, index, tuple(shape[1:]), kind=loss.noise, dtype=dtype)
+        detached = [t.detach() for t in terms]
+        coefs = loss.coefficients(detached, self.label, rows.actions, noise)
+        weights = element_weights(shape, rows.mask, loss.reduction, dtype)
+        return list(terms), [c * weights for c in coefs]
+
     def _output_gradient(self, returned: Any, z: torch.Tensor, rows: _Rows) -> torch.Tensor:
         """Return the gradient of every row's loss (or Fisher form) w.r.t. the head's output."""
         n = rows.n
-        if self.output == "head":
-            prediction = z
-        elif self.output == "model":
-            prediction = returned
-        else:
-            prediction = self.output(returned)  # type: ignore[operator]
+        prediction = self._prediction(returned, z)
         loss = self.loss
         if isinstance(loss, CallableLoss):
             surrogate = loss.per_sample(prediction, rows.actions, rows.loss_inputs, n).sum()
         else:
-            terms = loss.terms(prediction)
-            shape = terms[0].shape
-            if len(shape) == 0 or shape[0] != n:
-                raise ValueError(
-                    f"the prediction has shape {tuple(shape)}; {loss.name} needs one row per "
-                    f"state on dim 0 ({n} rows)"
-                )
-            noise = None
-            if self.label == "sampled":
-                assert rows.seed is not None
-                index = torch.arange(rows.first_row, rows.first_row + n, device=z.device)
-                noise = row_noise(
-                    rows.seed, index, tuple(shape[1:]), kind=loss.noise, dtype=z.dtype
-                )
-            detached = [t.detach() for t in terms]
-            coefs = loss.coefficients(detached, self.label, rows.actions, noise)
-            weights = element_weights(shape, rows.mask, loss.reduction, z.dtype)
-            surrogate = sum(((c * weights) * t).sum() for c, t in zip(coefs, terms, strict=True))
+            terms, weighted = self._coefficients(prediction, rows, like=z)
+            surrogate = sum((cw * t).sum() for cw, t in zip(weighted, terms, strict=True))
         if not isinstance(surrogate, torch.Tensor) or not surrogate.requires_grad:
             raise ValueError(
                 f"the loss does not depend on the output of head {self.head_name!r}: pass the "
@@ -487,3 +644,30 @@ def _vmap_grad(head: nn.Module, x: torch.Tensor, g: torch.Tensor) -> torch.Tenso
     grads = vmap(grad(contribution), in_dims=(None, 0, 0))(params, x, g)
     n = x.shape[0]
     return torch.cat([grads[name].reshape(n, -1) for name in params], dim=1).to(torch.float32)
+
+
+def _beyond_last(params: str | Sequence[str]) -> bool:
+    """Whether ``params`` asks for more (or other) than the head's parameters."""
+    if isinstance(params, str):
+        if params not in PARAMS:
+            raise ValueError(
+                f"params must be one of {PARAMS} or a list of parameter / module names; got "
+                f"{params!r}"
+            )
+        return params != "last"
+    return True
+
+
+def _deep_method(method: str, params: str | Sequence[str]) -> str:
+    """Return the per-sample gradient method for ``params`` beyond the last layer."""
+    if not _beyond_last(params):
+        raise ValueError(
+            "method='loop' is for params beyond the last layer ('trainable', 'all' or names); "
+            "the last layer uses 'closed_form' or 'vmap_grad'"
+        )
+    if method == "closed_form":
+        raise ValueError(
+            f"method='closed_form' is the last layer's; params={params!r} is computed with "
+            "'vmap_grad' (or 'auto') or 'loop'"
+        )
+    return "vmap_grad" if method == "auto" else method
