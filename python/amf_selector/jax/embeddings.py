@@ -45,13 +45,17 @@ second full-size copy of the batch ever exists.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import Any, Literal
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 from jax.flatten_util import ravel_pytree
+
+from ..countsketch import check_sketch
+from ..space import EmbeddingSpace, layout_fingerprint
+from .sketch import bounded_rows, layout_of, leaf_paths, micro_rows, select_leaves
 
 __all__ = [
     "EMBEDDINGS",
@@ -378,6 +382,19 @@ class Embedder:
     chunk_rows : int, optional
         Rows per device computation in :meth:`write` (default 4096). Every chunk has this size
         (the last one is padded), so the function compiles once.
+    params : {"last", "all"} or list of str, optional
+        What a loss-gradient embedding differentiates (:mod:`amf_selector.jax.sketch`): the
+        head (default), every leaf of ``params``, or the leaves under the given paths
+        (``["torso/1", "head"]``).
+    sketch : int, optional
+        Width k of a seeded CountSketch of the rows (:mod:`amf_selector.countsketch`; the
+        same map as the torch embedder's). Default None: exact rows of width D.
+    sketch_seed : int, optional
+        Seed of the sketch (default 0): the same for every embedder of one ranking.
+    max_grad_bytes : int, optional
+        Bound on the per-sample gradients of a micro-chunk (default 1 GiB): rows are
+        differentiated ``max_grad_bytes // (4 D)`` at a time when ``params`` is not "last" or
+        a sketch is taken.
 
     Examples
     --------
@@ -396,6 +413,10 @@ class Embedder:
         label: str = "expected",
         method: str = "auto",
         chunk_rows: int = 4096,
+        params: str | Sequence[str] = "last",
+        sketch: int | None = None,
+        sketch_seed: int = 0,
+        max_grad_bytes: int = 2**30,
     ) -> None:
         if embedding not in EMBEDDINGS:
             raise ValueError(f"embedding must be one of {EMBEDDINGS}; got {embedding!r}")
@@ -415,9 +436,108 @@ class Embedder:
             method = "closed_form" if head is dense_gaussian_head else "vmap_grad"
         self.method = method
         self.chunk_rows = int(chunk_rows)
+        self._configure_sketch(params, sketch, sketch_seed, max_grad_bytes)
         self._jitted = jax.jit(self._embed)
 
+    # ------------------------------------------------------------------------------------------
+    # Parameters beyond the last layer and the sketch (issue 13; amf_selector.jax.sketch)
+
+    def _configure_sketch(
+        self, params: str | Sequence[str], k: int | None, seed: int, max_grad_bytes: int
+    ) -> None:
+        if not (isinstance(params, str) and params == "last"):
+            if isinstance(params, str) and params != "all":
+                select_leaves({}, params)  # raises the error naming the choices
+            params = params if isinstance(params, str) else tuple(params)
+        if (params != "last" or k is not None) and self.embedding != "loss_gradient":
+            raise ValueError(
+                f"params and sketch choose and compress the parameters of a loss gradient; "
+                f"embedding={self.embedding!r} differentiates none (use 'loss_gradient')"
+            )
+        if isinstance(max_grad_bytes, bool) or not isinstance(max_grad_bytes, int):
+            raise TypeError(f"max_grad_bytes must be an int; got {max_grad_bytes!r}")
+        if max_grad_bytes < 1:
+            raise ValueError(f"max_grad_bytes must be >= 1; got {max_grad_bytes}")
+        self.params = params
+        self.sketch = check_sketch(k, seed) if k is not None else None
+        self.max_grad_bytes = max_grad_bytes
+
+    def space(self, params: Any) -> EmbeddingSpace:
+        """Return the space of the rows for a policy's ``params``: parameters and sketch."""
+        if self.embedding != "loss_gradient":
+            return EmbeddingSpace(params=self.embedding, n_parameters=0, layout="")
+        if self.params == "last":
+            d = embedding_dim(self.head_params(params))
+            layout = layout_fingerprint(leaf_paths(self.head_params(params)))
+        else:
+            d, layout = layout_of(params, select_leaves(params, self.params))
+        kind = self.params if isinstance(self.params, str) else "names"
+        if self.sketch is None:
+            return EmbeddingSpace(kind, d, layout, dim=d)
+        k, seed = self.sketch
+        return EmbeddingSpace(kind, d, layout, "countsketch", k, seed, dim=k)
+
     def _embed(
+        self,
+        params: Any,
+        obs: jax.Array,
+        actions: jax.Array | None,
+        key: jax.Array | None,
+        row_offset: jax.Array | int,
+    ) -> jax.Array:
+        if self.params == "last" and self.sketch is None:
+            return self._embed_last(params, obs, actions, key, row_offset)
+        d = self.space(params).n_parameters
+        r = micro_rows(int(obs.shape[0]), 4 * d, self.max_grad_bytes)
+        exact = self._embed_last if self.params == "last" else self._embed_deep
+        return bounded_rows(
+            lambda o, a, off: exact(params, o, a, key, off),
+            obs,
+            actions,
+            row_offset,
+            rows_at_once=r,
+            sketch=self.sketch,
+        ).astype(jnp.float32)
+
+    def _embed_deep(
+        self,
+        params: Any,
+        obs: jax.Array,
+        actions: jax.Array | None,
+        key: jax.Array | None,
+        row_offset: jax.Array | int,
+    ) -> jax.Array:
+        """Per-sample gradients of the label's surrogate w.r.t. the chosen leaves, (n, D).
+
+        The output coefficients (label, Fisher form) come from one batched pass and are held
+        fixed; row i's gradient is that of ``<g_mean_i, mean_i(theta)> + <g_std_i,
+        log_std_i(theta)>`` through the whole policy (the last layer's path when only the
+        head is chosen).
+        """
+        h = self.features(params, obs)
+        mean, log_std = jax.vmap(self.head, in_axes=(None, 0))(self.head_params(params), h)
+        g_mean, g_std = _output_coefficients(mean, log_std, self.label, actions, key, row_offset)
+        g_mean, g_std = jax.lax.stop_gradient(g_mean), jax.lax.stop_gradient(g_std)
+        leaves, treedef = jax.tree_util.tree_flatten(params)
+        chosen = select_leaves(params, self.params)
+
+        def one(sel: list[jax.Array], o: jax.Array, gm: jax.Array, gs: jax.Array) -> jax.Array:
+            full = list(leaves)
+            for i, leaf in zip(chosen, sel, strict=True):
+                full[i] = leaf
+            p = jax.tree_util.tree_unflatten(treedef, full)
+            m, s = self.head(self.head_params(p), self.features(p, o[None])[0])
+            return jnp.vdot(gm, m) + jnp.vdot(gs, s)
+
+        grads = jax.vmap(jax.grad(one), in_axes=(None, 0, 0, 0))(
+            [leaves[i] for i in chosen], obs, g_mean, g_std
+        )
+        n = obs.shape[0]
+        return jnp.concatenate([g.reshape(n, -1) for g in grads], axis=1)
+
+    # ------------------------------------------------------------------------------------------
+
+    def _embed_last(
         self,
         params: Any,
         obs: jax.Array,
