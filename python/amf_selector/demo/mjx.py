@@ -36,7 +36,7 @@ import json
 import math
 import sys
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field, replace
 from functools import partial
@@ -130,6 +130,13 @@ class ExperimentConfig:
         Embedding label (``expected``, ``sampled``).
     chunk_rows : int
         Rows per embedding chunk.
+    embed_params : str or tuple of str
+        What the embeddings differentiate (``amf_selector.jax.Embedder(params=...)``):
+        ``"last"`` (the last layer), ``"all"``, or leaf paths such as ``("torso/1", "head")``.
+    sketch : int or None
+        Width of the seeded CountSketch of the embeddings (None: exact rows).
+    sketch_seed : int
+        Seed of the sketch (the same for every round: one space per run).
     """
 
     env: ReachConfig = field(default_factory=ReachConfig)
@@ -155,6 +162,9 @@ class ExperimentConfig:
     temperature: float = 1.0
     label: str = "expected"
     chunk_rows: int = 1024
+    embed_params: str | tuple[str, ...] = "last"
+    sketch: int | None = None
+    sketch_seed: int = 0
 
     def __post_init__(self) -> None:
         """Check names and ranges."""
@@ -263,6 +273,9 @@ class Worker:
             head_params=lambda p: p["head"],
             label=cfg.label,
             chunk_rows=cfg.chunk_rows,
+            params=cfg.embed_params,
+            sketch=cfg.sketch,
+            sketch_seed=cfg.sketch_seed,
         )
 
         def loglik(
@@ -402,27 +415,34 @@ class Worker:
     # The pool request
 
     def pool_arrays(
-        self, policy: dict[str, Any], pool: Rollouts, n_demos: int, key: jax.Array | None = None
+        self,
+        policy: dict[str, Any],
+        pool: Rollouts,
+        n_demos: int,
+        key: jax.Array | None = None,
+        embedder: Embedder | None = None,
     ) -> dict[str, np.ndarray]:
         """Embeddings, trajectory ids and importance log-likelihoods of a pool.
 
         The first ``n_demos`` trajectories of ``pool`` are demonstrations (their states paired
         with their own task are the conditioning rows); the rest are policy rollouts.
+        ``embedder`` replaces the worker's own (e.g. to rank the same pool in another space).
         """
         cfg, t = self.config, self.n_tasks
+        embedder = embedder or self.embedder
         stride = cfg.state_stride
         states = np.asarray(pool.states)[:, ::stride]  # (M, L_s, 4)
         m, ls = states.shape[:2]
         flat = states.reshape(-1, 4).astype(np.float32)
         s = m * ls
-        d = self.embedder.dim(policy["theta"], (self.obs_dim,))
+        d = embedder.dim(policy["theta"], (self.obs_dim,))
         embeddings = np.empty((t, s, d), np.float32)
         with self.timer.stage("embeddings", t * s):
             # Every (task, state) pair at once: row c * S + s of the [T * S, d] view.
             # Built on the host: shapes change every round, eager device ops would recompile.
             features = np.repeat(self.env.task_features, s, axis=0)
             obs = np.concatenate([np.tile(flat, (t, 1)), features], axis=1)
-            self.embedder.write(policy["theta"], obs, embeddings.reshape(t * s, d), key=key)
+            embedder.write(policy["theta"], obs, embeddings.reshape(t * s, d), key=key)
         with self.timer.stage("log-likelihoods", m * t * self.horizon):
             loglik = self._pool_loglik(policy, pool)
         pool_traj = np.repeat(np.arange(m, dtype=np.uint32), ls)
@@ -490,10 +510,31 @@ def prepare_seed(worker: Worker, seed: int) -> SeedSetup:
     return SeedSetup(seed, prior, pretrain, counts, bank, np.zeros(t))
 
 
+@dataclass(frozen=True)
+class RoundView:
+    """What an observer of :func:`run_strategy` sees after each round's ranking."""
+
+    worker: Worker
+    round: int
+    policy: dict[str, Any]
+    pool: Rollouts
+    n_demos: int
+    ranking: amf_selector.Ranking
+    request: dict[str, Any]  # the rank_pool keywords besides the pool arrays
+
+
 def run_strategy(
-    worker: Worker, setup: SeedSetup, strategy: str, client: amf_selector.Client
+    worker: Worker,
+    setup: SeedSetup,
+    strategy: str,
+    client: amf_selector.Client,
+    observer: Callable[[RoundView], None] | None = None,
 ) -> RunResult:
-    """Run the fine-tuning rounds of one strategy on one seed against the selector."""
+    """Run the fine-tuning rounds of one strategy on one seed against the selector.
+
+    ``observer`` (optional) is called with a :class:`RoundView` after every ranking, before
+    the demonstrations are collected (e.g. to rank the same pool in another space).
+    """
     cfg, t = worker.config, worker.n_tasks
     objective, adaptive = STRATEGIES[strategy]
     start = time.perf_counter()
@@ -516,17 +557,17 @@ def run_strategy(
         pool = _concat([demos, pool_rollouts])
         key, k_embed = jax.random.split(key)
         arrays = worker.pool_arrays(policy, pool, n_demos=len(demos), key=k_embed)
+        request = {
+            "task_counts": counts.copy(),
+            "objective": objective,
+            "noise_var": cfg.noise_var,
+            "prior_var": cfg.prior_var,
+            "batch_size": cfg.batch_size,
+            "seed": setup.seed * 1000 + rnd,
+            "temperature": cfg.temperature,
+        }
         call_start = time.perf_counter()
-        ranking = client.rank_pool(
-            **arrays,
-            task_counts=counts,
-            objective=objective,
-            noise_var=cfg.noise_var,
-            prior_var=cfg.prior_var,
-            batch_size=cfg.batch_size,
-            seed=setup.seed * 1000 + rnd,
-            temperature=cfg.temperature,
-        )
+        ranking = client.rank_pool(**arrays, **request)
         call = time.perf_counter() - call_start
         tm = ranking.timings
         payload = sum(np.asarray(v).nbytes for v in arrays.values()) + counts.nbytes
@@ -534,6 +575,8 @@ def run_strategy(
         worker.timer.add("selector round trip", tm.get("round_trip", 0.0), 1)
         worker.timer.add("selector compute", tm.get("compute", 0.0), 1)
         worker.timer.add("selector decode+encode", tm.get("decode", 0.0) + tm.get("encode", 0.0), 1)
+        if observer is not None:
+            observer(RoundView(worker, rnd, policy, pool, len(demos), ranking, request))
         picks = [int(p) for p in ranking.picks]
         picks_log.append(picks)
         ess_log.append([float(e) for e in ranking.diagnostics.effective_sample_size])
@@ -570,6 +613,7 @@ def run_experiment(
     instance: str,
     *,
     progress: Any = None,
+    observer: Callable[[RoundView], None] | None = None,
 ) -> tuple[list[RunResult], Worker]:
     """Run every strategy on every seed against the selector ``instance``."""
     say = progress or (lambda _msg: None)
@@ -580,7 +624,7 @@ def run_experiment(
         for seed in range(config.seeds):
             setup = prepare_seed(worker, seed)
             for strategy in config.strategies:
-                result = run_strategy(worker, setup, strategy, client)
+                result = run_strategy(worker, setup, strategy, client, observer)
                 results.append(result)
                 say(
                     f"[{time.perf_counter() - t0:6.1f} s] seed {seed} {strategy:<16} "
