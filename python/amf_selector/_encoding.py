@@ -713,6 +713,7 @@ class ResponsePlan:
             ),
             mode=self.mode.wire_name,
             sampling=sampling,
+            embedding_space=None,  # recorded by the client when the request names it
             timings={
                 "decode": float(decode_seconds),
                 "compute": float(compute_seconds),
