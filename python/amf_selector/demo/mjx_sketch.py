@@ -48,7 +48,8 @@ from .mjx import (
     RunResult,
     Timer,
     Worker,
-    run_experiment,
+    prepare_seed,
+    run_strategy,
     summarize,
     throughput,
 )
@@ -155,20 +156,21 @@ class Agreement:
         return out
 
 
-def _probes(base: ExperimentConfig, variant: Variant, widths: Sequence[int]) -> dict[str, Embedder]:
-    def make(params: str | tuple[str, ...], k: int | None) -> Embedder:
-        return Embedder(
-            mlp_features,
-            head_params=lambda p: p["head"],
-            label=base.label,
-            chunk_rows=base.chunk_rows,
-            params=params,
-            sketch=k,
-            sketch_seed=SKETCH_SEED,
-        )
+def _embedder(base: ExperimentConfig, params: str | tuple[str, ...], k: int | None) -> Embedder:
+    return Embedder(
+        mlp_features,
+        head_params=lambda p: p["head"],
+        label=base.label,
+        chunk_rows=base.chunk_rows,
+        params=params,
+        sketch=k,
+        sketch_seed=SKETCH_SEED,
+    )
 
-    probes = {f"{variant.name}-k{k}": make(variant.params, k) for k in widths}
-    probes["last"] = make("last", None)
+
+def _probes(base: ExperimentConfig, variant: Variant, widths: Sequence[int]) -> dict[str, Embedder]:
+    probes = {f"{variant.name}-k{k}": _embedder(base, variant.params, k) for k in widths}
+    probes["last"] = _embedder(base, "last", None)
     return probes
 
 
@@ -179,42 +181,57 @@ def run_comparison(
     instance: str,
     progress: Any,
 ) -> dict[str, Any]:
-    """Run every arm on the same seeds; return the results record."""
-    results: dict[str, list[RunResult]] = {}
+    """Run every arm on the same seeds; return the results record.
+
+    One worker serves every arm (its rollouts and fine-tuning compile once) and each seed's
+    pre-training and expert bank are made once and shared by the arms, which differ only in
+    the embedder the worker ranks with: the comparison is paired by seed.
+    """
+    strategies = tuple(dict.fromkeys(arm.strategy for arm in arms))
+    worker = Worker(replace(base, strategies=strategies))
+    embedders = {arm.name: _embedder(base, arm.params, arm.sketch) for arm in arms}
+    probes = {
+        arm.name: Agreement(_probes(base, arm, widths), base.env.n_tasks)
+        for arm in arms
+        if arm.sketch is None and arm.name in _PROBED
+    }
+    timers = {arm.name: Timer() for arm in arms}
+    seconds = dict.fromkeys(embedders, 0.0)
+    results: dict[str, list[RunResult]] = {arm.name: [] for arm in arms}
+    t0 = time.perf_counter()
+    with amf_selector.Client(instance, timeout=300.0) as client:
+        for probe in probes.values():
+            probe.client = client
+        for seed in range(base.seeds):
+            worker.timer = Timer()
+            setup = prepare_seed(worker, seed)
+            for arm in arms:
+                worker.embedder, worker.timer = embedders[arm.name], timers[arm.name]
+                start = time.perf_counter()
+                result = run_strategy(worker, setup, arm.strategy, client, probes.get(arm.name))
+                seconds[arm.name] += time.perf_counter() - start
+                results[arm.name].append(result)
+                progress(
+                    f"[{time.perf_counter() - t0:6.0f} s] seed {seed} {arm.name:<12} "
+                    f"success {result.initial:.2f} -> {result.curve[-1]:.2f}  "
+                    f"auc {np.mean(result.curve):.3f}  ({result.seconds:.0f} s)"
+                )
+    theta = _any_theta(worker)
     timings: dict[str, dict[str, Any]] = {}
-    agreement: dict[str, Any] = {}
     spaces: dict[str, Any] = {}
     for arm in arms:
-        config = replace(
-            base,
-            strategies=(arm.strategy,),
-            embed_params=arm.params,
-            sketch=arm.sketch,
-            sketch_seed=SKETCH_SEED,
-        )
-        probe = None
-        if arm.sketch is None and arm.name in _PROBED:
-            probe = Agreement(_probes(base, arm, widths), base.env.n_tasks)
-        start = time.perf_counter()
-        with amf_selector.Client(instance, timeout=300.0) as client:
-            if probe is not None:
-                probe.client = client
-            run, worker = run_experiment(config, instance, progress=progress, observer=probe)
-        results[arm.name] = run
-        tp = throughput(worker, run)
+        worker.timer = timers[arm.name]
+        tp = throughput(worker, results[arm.name])
         timings[arm.name] = {
-            "seconds": time.perf_counter() - start,
+            "seconds": seconds[arm.name],
             "embedding_rows_per_s": tp["embedding_rows_per_s"],
             "selector_compute_ms": tp["selector_compute_ms"],
             "selector_round_trip_ms": tp["selector_round_trip_ms"],
             "selector_request_mb": tp["selector_request_mb"],
             "embedding_first_call_s": tp["first_call_seconds"].get("embeddings"),
         }
-        theta = _any_theta(worker)
-        spaces[arm.name] = worker.embedder.space(theta).to_dict()
-        if probe is not None:
-            agreement[arm.name] = probe.summary()
-        progress(f"{arm.name}: {timings[arm.name]['seconds']:.0f} s")
+        spaces[arm.name] = embedders[arm.name].space(theta).to_dict()
+    agreement = {name: probe.summary() for name, probe in probes.items()}
     return _record(base, arms, results, timings, agreement, spaces)
 
 
