@@ -263,6 +263,11 @@ def main() -> int:
     p.add_argument("--selector-targets", type=int, default=4096)
     p.add_argument("--selector-candidates", type=int, default=1024)
     p.add_argument("--selector-demos", type=int, default=256)
+    p.add_argument(
+        "--selector-dims",
+        default="",
+        help="more row widths to time the selector on (e.g. another policy's last layer)",
+    )
     p.add_argument("--out", type=Path)
     args = p.parse_args()
     args.widths = [int(w) for w in args.widths.split(",") if w]
@@ -283,7 +288,8 @@ def main() -> int:
         record["policies"].append(bench_policy(name.strip(), args, device))
     if args.selector:
         lasts = [pol["last_dim"] for pol in record["policies"]]
-        record["selector"] = bench_selector(sorted({*lasts, *args.widths}), args)
+        extra = [int(d) for d in args.selector_dims.split(",") if d]
+        record["selector"] = bench_selector(sorted({*lasts, *args.widths, *extra}), args)
     record["load_average_after"] = h.load_average()
     record["seconds"] = time.perf_counter() - start
     text = json.dumps(record, indent=2)

@@ -37,6 +37,7 @@ import numpy as np
 __all__ = [
     "MAX_COORDINATES",
     "MAX_WIDTH",
+    "check_embedder_options",
     "check_sketch",
     "countsketch",
     "countsketch_tables",
@@ -71,6 +72,34 @@ def check_sketch(k: object, seed: object) -> tuple[int, int]:
     if not 0 <= int(seed) < 2**64:
         raise ValueError(f"sketch_seed must be in [0, 2**64); got {seed}")
     return int(k), int(seed)
+
+
+def check_embedder_options(
+    embedding: str, beyond_last: bool, k: object, seed: object, max_grad_bytes: object
+) -> tuple[int, int] | None:
+    """Validate the options both embedders share for gradients beyond the last layer.
+
+    Returns
+    -------
+    (k, seed) or None
+        The checked sketch, or None when ``k`` is None (exact rows).
+
+    Raises
+    ------
+    TypeError, ValueError
+        Naming ``params`` / ``sketch`` (only for a loss-gradient embedding), ``sketch``,
+        ``sketch_seed`` or ``max_grad_bytes`` and the limit.
+    """
+    if (beyond_last or k is not None) and embedding != "loss_gradient":
+        raise ValueError(
+            f"params and sketch choose and compress the parameters of a loss gradient; "
+            f"embedding={embedding!r} differentiates none (use 'loss_gradient')"
+        )
+    if isinstance(max_grad_bytes, bool) or not isinstance(max_grad_bytes, int):
+        raise TypeError(f"max_grad_bytes must be an int; got {max_grad_bytes!r}")
+    if max_grad_bytes < 1:
+        raise ValueError(f"max_grad_bytes must be >= 1; got {max_grad_bytes}")
+    return None if k is None else check_sketch(k, seed)
 
 
 def _mix(x: np.ndarray) -> np.ndarray:

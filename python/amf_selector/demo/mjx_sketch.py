@@ -48,6 +48,7 @@ from .mjx import (
     RunResult,
     Timer,
     Worker,
+    _jsonable,
     prepare_seed,
     run_strategy,
     summarize,
@@ -323,18 +324,6 @@ def _load() -> str:
         return " ".join(Path("/proc/loadavg").read_text().split()[:3])
     except OSError:
         return ""
-
-
-def _jsonable(value: Any) -> Any:
-    if isinstance(value, dict):
-        return {k: _jsonable(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [_jsonable(v) for v in value]
-    if isinstance(value, np.generic):
-        value = value.item()
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    return value
 
 
 def _parser() -> argparse.ArgumentParser:

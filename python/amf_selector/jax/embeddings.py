@@ -53,7 +53,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.flatten_util import ravel_pytree
 
-from ..countsketch import check_sketch
+from ..countsketch import check_embedder_options
 from ..space import EmbeddingSpace, layout_fingerprint
 from .sketch import bounded_rows, layout_of, leaf_paths, micro_rows, select_leaves
 
@@ -449,17 +449,10 @@ class Embedder:
             if isinstance(params, str) and params != "all":
                 select_leaves({}, params)  # raises the error naming the choices
             params = params if isinstance(params, str) else tuple(params)
-        if (params != "last" or k is not None) and self.embedding != "loss_gradient":
-            raise ValueError(
-                f"params and sketch choose and compress the parameters of a loss gradient; "
-                f"embedding={self.embedding!r} differentiates none (use 'loss_gradient')"
-            )
-        if isinstance(max_grad_bytes, bool) or not isinstance(max_grad_bytes, int):
-            raise TypeError(f"max_grad_bytes must be an int; got {max_grad_bytes!r}")
-        if max_grad_bytes < 1:
-            raise ValueError(f"max_grad_bytes must be >= 1; got {max_grad_bytes}")
+        self.sketch = check_embedder_options(
+            self.embedding, params != "last", k, seed, max_grad_bytes
+        )
         self.params = params
-        self.sketch = check_sketch(k, seed) if k is not None else None
         self.max_grad_bytes = max_grad_bytes
 
     def space(self, params: Any) -> EmbeddingSpace:

@@ -34,6 +34,7 @@ import torch
 from torch import nn
 from torch.func import functional_call, grad, vmap
 
+from ..countsketch import check_embedder_options
 from ..space import EmbeddingSpace
 from .batch import check_device, count_rows, slice_rows
 from .chunks import ChunkCopy, HostCopy, TensorCopy, check_out, write_chunks
@@ -218,15 +219,7 @@ class Embedder:
     ) -> None:
         """Resolve ``params``, the sketch and the memory plan (all None on the default path)."""
         deep = _beyond_last(params)
-        if (deep or k is not None) and self.embedding != "loss_gradient":
-            raise ValueError(
-                f"params and sketch choose and compress the parameters of a loss gradient; "
-                f"embedding={self.embedding!r} differentiates none (use 'loss_gradient')"
-            )
-        if isinstance(max_grad_bytes, bool) or not isinstance(max_grad_bytes, int):
-            raise TypeError(f"max_grad_bytes must be an int; got {max_grad_bytes!r}")
-        if max_grad_bytes < 1:
-            raise ValueError(f"max_grad_bytes must be >= 1; got {max_grad_bytes}")
+        sketch = check_embedder_options(self.embedding, deep, k, seed, max_grad_bytes)
         self.max_grad_bytes = max_grad_bytes
         self.params = params if isinstance(params, str) else tuple(params)
         self.selection = (
@@ -234,7 +227,7 @@ class Embedder:
             if deep or k is not None
             else None
         )
-        self.sketcher = CountSketch(k, seed) if k is not None else None
+        self.sketcher = CountSketch(*sketch) if sketch is not None else None
         self._deep: ParamGradients | None = None
         if deep:
             assert self.selection is not None
