@@ -44,6 +44,7 @@ from .errors import (
 from .npz import load_request, save_request
 from .process import default_selector_binary, selector_process
 from .result import Ranking, Sampling, TaskDiagnostics, load_ranking
+from .space import EmbeddingSpace, common_space
 from .wire import PROTOCOL_VERSION, Kernel, Objective
 
 #: The package's version: the Rust workspace's (one number for the wheel, both crates and the
@@ -52,6 +53,7 @@ __version__ = package_version()
 
 __all__ = [
     "Client",
+    "EmbeddingSpace",
     "Kernel",
     "Objective",
     "PROTOCOL_VERSION",
@@ -68,6 +70,7 @@ __all__ = [
     "SelectorTimeout",
     "TaskDiagnostics",
     "__version__",
+    "common_space",
     "load_ranking",
     "load_request",
     "save_request",

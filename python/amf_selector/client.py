@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import ctypes
+import dataclasses
 import os
 import stat
 import threading
@@ -19,6 +20,7 @@ from . import _plans
 from ._spin import SpinWindow
 from .errors import RequestRejected, SelectorError, SelectorNotRunning, SelectorTimeout
 from .result import Ranking
+from .space import EmbeddingSpace
 from .wire import (
     DEFAULT_INSTANCE,
     PAYLOAD_WORD_BYTES,
@@ -511,6 +513,7 @@ class Client:
         batch_size: int = 1,
         seed: int = 0,
         n_tasks: int | None = None,
+        embedding_space: EmbeddingSpace | None = None,
     ) -> Ranking:
         """Rank tasks by how much a demonstration of each would help.
 
@@ -554,6 +557,10 @@ class Client:
         n_tasks : int, optional
             Number of tasks T; default ``len(task_counts)`` if given, else 1 + the largest
             task id in ``block_task`` and ``target_tasks``.
+        embedding_space : EmbeddingSpace, optional
+            The space of the rows (``embedder.space``; :func:`amf_selector.space.common_space`
+            of several embedders): its width is checked against the rows' and it is echoed
+            in the answer (``Ranking.embedding_space``).
 
         Returns
         -------
@@ -598,7 +605,8 @@ class Client:
             seed=seed,
             n_tasks=enc.default_n_tasks(arrays) if n_tasks is None else n_tasks,
         )
-        return self._request(arrays, params, Kind.RANK)
+        _check_space(embedding_space, arrays["targets"].shape[-1])
+        return _with_space(self._request(arrays, params, Kind.RANK), embedding_space)
 
     def _request(
         self,
@@ -728,6 +736,7 @@ class Client:
         seed: int = 0,
         temperature: float = 1.0,
         max_proxies: int = 0,
+        embedding_space: EmbeddingSpace | None = None,
     ) -> Ranking:
         """Rank tasks from a pool of trajectories; the selector computes the importance weights.
 
@@ -768,6 +777,8 @@ class Client:
         max_proxies : int, optional
             Proxy blocks kept per task, the heaviest first (ties: the smaller trajectory id);
             0 (default) keeps all.
+        embedding_space : EmbeddingSpace, optional
+            As in :meth:`rank` (checked against ``pool_embeddings``' width).
 
         Returns
         -------
@@ -808,7 +819,8 @@ class Client:
             temperature=temperature,
             max_proxies=max_proxies,
         )
-        return self._request(arrays, params, Kind.POOL)
+        _check_space(embedding_space, arrays["pool_embeddings"].shape[-1])
+        return _with_space(self._request(arrays, params, Kind.POOL), embedding_space)
 
     def rank_gp(
         self,
@@ -1128,6 +1140,7 @@ class RequestLoan:
         batch_size: int = 1,
         seed: int = 0,
         n_tasks: int | None = None,
+        embedding_space: EmbeddingSpace | None = None,
     ) -> Ranking:
         """Send the request and wait for the answer; the loan is released either way.
 
@@ -1149,13 +1162,14 @@ class RequestLoan:
             seed=seed,
             n_tasks=self._n_tasks if n_tasks is None else n_tasks,
         )
+        _check_space(embedding_space, self._dim)
         client = self._client
         plan = client._plans.request(Kind.RANK, self._shapes, params)
         with client._lock:
             client._check_open()
             uninit = self._finish()
             ranking: Ranking = client._send(uninit, plan, Kind.RANK)
-            return ranking
+            return _with_space(ranking, embedding_space)
 
     def release(self) -> None:
         """Give the loaned memory back without sending (idempotent)."""
@@ -1334,6 +1348,27 @@ class Session:
             f"Session(id={self.session_id:#x}, d={self.dim}, rows={self.rows}, "
             f"kappa={self.kappa:.6g}, {state})"
         )
+
+
+def _check_space(space: EmbeddingSpace | None, dim: int) -> None:
+    """Check an ``embedding_space=`` argument against the width of the request's rows."""
+    if space is None:
+        return
+    if not isinstance(space, EmbeddingSpace):
+        raise TypeError(
+            f"embedding_space must be an amf_selector.space.EmbeddingSpace (embedder.space); "
+            f"got {type(space).__name__}"
+        )
+    if space.dim != dim:
+        raise ValueError(
+            f"embedding_space has width {space.dim} ({space.describe()}) but the request's "
+            f"rows have width {dim}"
+        )
+
+
+def _with_space(ranking: Ranking, space: EmbeddingSpace | None) -> Ranking:
+    """Return the ranking with the space it was computed in (``Ranking.embedding_space``)."""
+    return ranking if space is None else dataclasses.replace(ranking, embedding_space=space)
 
 
 def _default_shm_dir() -> str:

@@ -10,6 +10,8 @@ from typing import Any, TypeVar
 
 import numpy as np
 
+from .space import EmbeddingSpace
+
 __all__ = ["Ranking", "Sampling", "TaskDiagnostics", "load_ranking"]
 
 _T = TypeVar("_T")
@@ -129,6 +131,10 @@ class Ranking:
     device_fallback : str
         Why a selector configured for a GPU computed this ranking on the CPU: ``"none"``,
         ``"small_request"``, ``"unsupported"``, ``"no_gpu"``, ``"memory"`` or ``"gpu_error"``.
+    embedding_space : EmbeddingSpace or None
+        The space the rows were embedded in (parameters, sketch width k and seed), when the
+        request passed ``embedding_space=`` (:mod:`amf_selector.space`). Recorded on the
+        client side: the selector never sees it.
     """
 
     tasks: np.ndarray
@@ -144,6 +150,7 @@ class Ranking:
     device: str = "cpu"
     cross_precision: str = "none"
     device_fallback: str = "none"
+    embedding_space: EmbeddingSpace | None = None
 
     @property
     def ranking(self) -> list[tuple[int, float]]:
@@ -215,6 +222,8 @@ class Ranking:
             lines.append(
                 f"kernel features: rank {self.feature_rank}, residual {self.kernel_residual:.3g}"
             )
+        if self.embedding_space is not None:
+            lines.append(f"embeddings: {self.embedding_space.describe()}")
         if self.timings:
             parts = ", ".join(f"{k} {v * 1e3:.3f} ms" for k, v in self.timings.items())
             lines.append(f"timings: {parts} (mode {self.mode})")
@@ -248,6 +257,8 @@ class Ranking:
             extra["feature_rank"] = self.feature_rank
         if self.sampling is not None:
             extra["sampling"] = self.sampling.to_dict()
+        if self.embedding_space is not None:
+            extra["embedding_space"] = self.embedding_space.to_dict()
         return {
             "ranking": [{"task": t, "score": s} for t, s in self.ranking],
             "picks": self.picks.tolist(),
@@ -315,6 +326,9 @@ class Ranking:
             device=str(device.get("device", "cpu")),
             cross_precision=str(device.get("precision", "none")),
             device_fallback=str(device.get("fallback", "none")),
+            embedding_space=None
+            if data.get("embedding_space") is None
+            else EmbeddingSpace(**data["embedding_space"]),
         )
 
 
