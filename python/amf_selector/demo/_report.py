@@ -5,7 +5,7 @@ from __future__ import annotations
 import math
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any, TextIO
 
@@ -117,8 +117,14 @@ def bootstrap_mean_ci(
     return np.quantile(means, alpha, axis=0), np.quantile(means, 1.0 - alpha, axis=0)
 
 
-def format_table(runs: Sequence[dict[str, Any]], strategies: Sequence[str]) -> str:
-    """AUC per coverage (rows) and strategy (columns), with paired AMF differences.
+def format_table(
+    runs: Sequence[dict[str, Any]],
+    strategies: Sequence[str],
+    *,
+    group: str = "coverage",
+    comparisons: Sequence[str] = ("uniform", "rebalance"),
+) -> str:
+    """AUC per setting (rows) and strategy (columns), with paired AMF differences.
 
     Parameters
     ----------
@@ -126,23 +132,29 @@ def format_table(runs: Sequence[dict[str, Any]], strategies: Sequence[str]) -> s
         Entries of ``results.json``'s ``runs`` (with ``per_seed``).
     strategies : sequence of str
         Column order.
+    group : str, optional
+        The key of a run that names its setting (a row): ``coverage`` for the integrator.
+    comparisons : sequence of str, optional
+        Strategies to give ``amf - strategy`` columns for (those present).
 
     Returns
     -------
     str
         The table.
     """
-    by_key = {(r["coverage"], r["strategy"]): r for r in runs}
-    coverages = sorted({r["coverage"] for r in runs})
-    comparisons = [s for s in ("uniform", "rebalance") if s in strategies and "amf" in strategies]
-    header = f"{'coverage':>8}" + "".join(f"  {s:>9}" for s in strategies)
+    by_key = {(r[group], r["strategy"]): r for r in runs}
+    settings = _ordered(r[group] for r in runs)
+    comparisons = [s for s in comparisons if s in strategies and "amf" in strategies]
+    width = max([len(group), *(len(str(k)) for k in settings)])
+    col = max([9, *(len(s) for s in strategies)])
+    header = f"{group:>{width}}" + "".join(f"  {s:>{col}}" for s in strategies)
     header += "".join(f"  {'amf-' + s + ' [90% CI]':>26}" for s in comparisons)
     lines = [header]
-    for k in coverages:
-        row = f"{k:>8}"
+    for k in settings:
+        row = f"{k!s:>{width}}"
         for s in strategies:
             run = by_key.get((k, s))
-            row += f"  {run['auc']:>9.3f}" if run else f"  {'-':>9}"
+            row += f"  {run['auc']:>{col}.3f}" if run else f"  {'-':>{col}}"
         for s in comparisons:
             diff = paired_difference(by_key.get((k, "amf")), by_key.get((k, s)))
             if diff is None:
@@ -152,6 +164,14 @@ def format_table(runs: Sequence[dict[str, Any]], strategies: Sequence[str]) -> s
                 row += f"  {f'{mean:+.3f} [{low:+.3f}, {high:+.3f}]':>26}"
         lines.append(row)
     return "\n".join(lines)
+
+
+def _ordered(keys: Any) -> list[Any]:
+    """Distinct keys, sorted when they are numbers, else in order of first appearance."""
+    distinct = list(dict.fromkeys(keys))
+    if all(isinstance(k, int | float) for k in distinct):
+        return sorted(distinct)
+    return distinct
 
 
 def paired_difference(
@@ -174,7 +194,13 @@ def paired_difference(
     return float(diffs.mean()), float(low), float(high)
 
 
-_COLORS = {"amf": "tab:blue", "uniform": "tab:gray", "rebalance": "tab:green", "vtl": "tab:orange"}
+_COLORS = {
+    "amf": "tab:blue",
+    "uniform": "tab:gray",
+    "rebalance": "tab:green",
+    "vtl": "tab:orange",
+    "amf-noprior": "tab:purple",
+}
 
 
 def plot_success(
@@ -184,8 +210,11 @@ def plot_success(
     *,
     batch_size: int = 1,
     n_tasks: int = 12,
+    group: str = "coverage",
+    panel_title: Callable[[Any], str] | None = None,
+    title: str = "2D integrator",
 ) -> bool:
-    """Plot multi-task success against demonstrations, one panel per coverage level.
+    """Plot multi-task success against demonstrations, one panel per setting (coverage level).
 
     Lines are means over seeds, bands 90% bootstrap intervals of the mean. Needs matplotlib;
     returns ``False`` (and writes nothing) when it is not installed.
@@ -201,7 +230,13 @@ def plot_success(
     batch_size : int, optional
         Demonstrations per round (the x axis counts demonstrations).
     n_tasks : int, optional
-        Number of tasks (for the panel titles).
+        Number of tasks (for the default panel titles).
+    group : str, optional
+        The key of a run that names its setting (a panel): ``coverage`` for the integrator.
+    panel_title : callable, optional
+        ``panel_title(setting) -> str`` (default: "k of n_tasks tasks pre-trained").
+    title : str, optional
+        What the figure shows, before ": success vs demonstrations".
 
     Returns
     -------
@@ -215,8 +250,13 @@ def plot_success(
         import matplotlib.pyplot as plt
     except ImportError:
         return False
-    coverages = sorted({r["coverage"] for r in runs})
-    n_panels = len(coverages)
+    settings = _ordered(r[group] for r in runs)
+    if panel_title is None:
+
+        def panel_title(k: Any) -> str:
+            return f"{k} of {n_tasks} tasks pre-trained"
+
+    n_panels = len(settings)
     n_cols = min(n_panels, 4)
     n_rows = math.ceil(n_panels / n_cols)
     fig, axes = plt.subplots(
@@ -226,8 +266,8 @@ def plot_success(
         sharey=True,
         squeeze=False,
     )
-    by_key = {(r["coverage"], r["strategy"]): r for r in runs}
-    for i, k in enumerate(coverages):
+    by_key = {(r[group], r["strategy"]): r for r in runs}
+    for i, k in enumerate(settings):
         ax = axes[i // n_cols][i % n_cols]
         for s in strategies:
             run = by_key.get((k, s))
@@ -239,7 +279,7 @@ def plot_success(
             color = _COLORS.get(s)
             ax.plot(x, curves.mean(axis=0), color=color, label=f"{s} (AUC {run['auc']:.2f})")
             ax.fill_between(x, low, high, color=color, alpha=0.2, linewidth=0)
-        ax.set_title(f"{k} of {n_tasks} tasks pre-trained")
+        ax.set_title(panel_title(k), fontsize=9)
         ax.set_ylim(-0.02, 1.02)
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7, loc="lower right")
@@ -250,7 +290,7 @@ def plot_success(
     for j in range(n_panels, n_rows * n_cols):
         axes[j // n_cols][j % n_cols].set_visible(False)
     n_seeds = max(r["seeds"] for r in runs)
-    fig.suptitle(f"2D integrator: success vs demonstrations (mean, 90% CI over {n_seeds} seeds)")
+    fig.suptitle(f"{title}: success vs demonstrations (mean, 90% CI over {n_seeds} seeds)")
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
