@@ -40,9 +40,7 @@ def test_task_sets_and_names_resolve():
     with pytest.raises(ValueError, match="empty"):
         mw.resolve_tasks(" , ")
     assert mw.default_goal_mode("shared-scene") == "fixed"
-    assert (
-        mw.default_goal_mode("mt10") == mw.default_goal_mode("reach,push") == "observed"
-    )
+    assert mw.default_goal_mode("mt10") == mw.default_goal_mode("reach,push") == "observed"
 
 
 def test_config_is_checked():
@@ -64,12 +62,8 @@ def test_observe_appends_the_task_code():
     assert obs.shape == (2, 2, 6) and obs.dtype == np.float32
     np.testing.assert_array_equal(obs[..., :3], states)
     np.testing.assert_array_equal(obs[0, 1, 3:], [0, 0, 1])
-    np.testing.assert_array_equal(
-        mw.observe(states[0], 1, 3)[:, 3:], [[0, 1, 0], [0, 1, 0]]
-    )
-    every = mw.observe(
-        states[:1], np.arange(3)[:, None], 3
-    )  # every state with every task
+    np.testing.assert_array_equal(mw.observe(states[0], 1, 3)[:, 3:], [[0, 1, 0], [0, 1, 0]])
+    every = mw.observe(states[:1], np.arange(3)[:, None], 3)  # every state with every task
     assert every.shape == (3, 2, 6)
     np.testing.assert_array_equal(every[2, 1], [*states[0, 1], 0, 0, 1])
 
@@ -222,10 +216,7 @@ def test_the_classifier_counts_ties_and_separates_distinct_tasks():
 
 def test_the_shared_scene_hides_the_task_and_mt10_does_not(shared):
     n = 30
-    first = [
-        np.stack([shared.first_state(c, 1000 * c + i) for i in range(n)])
-        for c in range(3)
-    ]
+    first = [np.stack([shared.first_state(c, 1000 * c + i) for i in range(n)]) for c in range(3)]
     report = mw.first_state_classifier(first, shared.config.tasks)
     assert abs(report.accuracy - 1 / 3) < 0.15, report.format()
     # Reach and pick-place start in identical states; push's puck rests 0.6 mm lower.
@@ -233,10 +224,7 @@ def test_the_shared_scene_hides_the_task_and_mt10_does_not(shared):
     assert max(report.per_task_standardized[0], report.per_task_standardized[2]) < 0.8
     mt10 = MetaworldTasks(EnvConfig(tasks="mt10"))
     try:
-        first = [
-            np.stack([mt10.first_state(c, 1000 * c + i) for i in range(8)])
-            for c in range(10)
-        ]
+        first = [np.stack([mt10.first_state(c, 1000 * c + i) for i in range(8)]) for c in range(10)]
     finally:
         mt10.close()
     report = mw.first_state_classifier(first, mt10.config.tasks)
