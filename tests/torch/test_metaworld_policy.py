@@ -159,3 +159,30 @@ def test_the_actor_is_deterministic_or_seeded_and_survives_pickling():
     np.testing.assert_array_equal(first, [b(raw, state) for _ in range(3)])
     assert not np.allclose(first[0], c(raw, state))
     assert not np.allclose(first[0], first[1])  # a fresh draw every step
+
+
+def test_batched_rollouts_match_one_episode_at_a_time():
+    from amf_selector.demo.metaworld_env import EnvConfig, EpisodeSpec, MetaworldTasks
+
+    cfg = EnvConfig(tasks="reach,push", horizon=40)
+    torch.manual_seed(0)
+    actor = PolicyActor(AdaptivePrior(GaussianMLP(cfg.obs_dim, hidden=(16,)), 2), 2)
+    states = np.random.default_rng(0).normal(size=(5, cfg.state_dim)).astype(np.float32)
+    tasks = np.array([0, 1, 1, 0, 1])
+    rows = np.stack(
+        [actor.episode(int(c), 0, False)(None, x) for x, c in zip(states, tasks, strict=True)]
+    )
+    np.testing.assert_allclose(actor.mode_batch(states, tasks), rows, rtol=1e-5, atol=1e-6)
+    # Two waves (a task repeats), a stochastic episode among the batched ones, order kept.
+    specs = [EpisodeSpec(0, 1), EpisodeSpec(1, 2), EpisodeSpec(0, 3), EpisodeSpec(1, 4, True)]
+    envs = MetaworldTasks(cfg)
+    try:
+        together = envs.run_many(specs, actor)
+        alone = [envs.run(s, actor) for s in specs]
+    finally:
+        envs.close()
+    assert [(e.task, e.seed) for e in together] == [(s.task, s.seed) for s in specs]
+    for a, b in zip(together, alone, strict=True):
+        assert a.length == b.length and a.success == b.success
+        np.testing.assert_allclose(a.states, b.states, atol=1e-4)
+        np.testing.assert_allclose(a.actions, b.actions, atol=1e-4)

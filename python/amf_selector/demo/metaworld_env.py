@@ -35,11 +35,13 @@ Two task sets are built in (:data:`TASK_SETS`), and any list of Metaworld names 
     coordinate notices).
 
 Episodes run in worker processes (:class:`Rollouts`, ``workers=2`` on a 2-core machine), each
-worker with one Metaworld environment per task, created on first use. A rollout is a list of
-:class:`EpisodeSpec` (task, seed, stochastic) and an *actor*: any picklable object with
-``episode(task, seed, stochastic) -> step`` where ``step(raw_obs, state) -> action``
-(:class:`ExpertActor` wraps the scripted experts; the demo's torch policy is another). The
-result does not depend on how many workers run it.
+worker with one Metaworld environment per task, created on first use, stepping episodes of
+different tasks side by side. A rollout is a list of :class:`EpisodeSpec` (task, seed,
+stochastic) and an *actor*: any picklable object with ``episode(task, seed, stochastic) ->
+step`` where ``step(raw_obs, state) -> action`` (:class:`ExpertActor` wraps the scripted
+experts; the demo's torch policy is another), optionally with a batched deterministic
+``mode_batch``. Episodes do not depend on how many workers run them, up to the rounding of a
+batched forward (the rows batched together depend on the share of episodes a worker gets).
 
 Run ``python -m amf_selector.demo.metaworld_env --tasks mt10`` to measure the experts' success
 per task, the step costs and the first-state classifier of a task set.
@@ -270,7 +272,12 @@ StepFn = Callable[[np.ndarray, np.ndarray], np.ndarray]
 
 
 class Actor(Protocol):
-    """What a rollout runs: one step function per episode."""
+    """What a rollout runs: one step function per episode.
+
+    An actor may also have ``mode_batch(states f32[n, state_dim], tasks int[n]) -> f32[n, 4]``,
+    the deterministic actions of a batch of states; the deterministic episodes of different
+    tasks then share one call per step (:meth:`MetaworldTasks.run_many`).
+    """
 
     def episode(self, task: int, seed: int, stochastic: bool) -> StepFn:
         """Return ``step(raw_obs f64[39], state f32[state_dim]) -> action f32[4]``."""
@@ -401,39 +408,90 @@ class MetaworldTasks:
 
     def run(self, spec: EpisodeSpec, actor: Actor) -> Episode:
         """Run one episode of ``actor``: until success or the horizon."""
+        return self.run_many([spec], actor)[0]
+
+    def run_many(self, specs: Sequence[EpisodeSpec], actor: Actor) -> list[Episode]:
+        """Run episodes, those of different tasks side by side; results in the order of ``specs``.
+
+        Each environment runs one episode at a time, so ``specs`` go in *waves* of at most one
+        episode per task, stepped in lockstep. When the actor has ``mode_batch(states, tasks)``
+        its deterministic episodes of a wave share one batched call per step (a policy's
+        forward costs about as much as a Metaworld step, and ten rows cost little more than
+        one); other episodes call their own step function.
+        """
+        waves: list[list[int]] = []
+        for i, spec in enumerate(specs):
+            wave = next((w for w in waves if all(specs[j].task != spec.task for j in w)), None)
+            if wave is None:
+                waves.append([i])
+            else:
+                wave.append(i)
+        out: list[Episode | None] = [None] * len(specs)
+        for wave in waves:
+            for i, episode in zip(
+                wave, self._run_wave([specs[i] for i in wave], actor), strict=True
+            ):
+                out[i] = episode
+        return [e for e in out if e is not None]
+
+    def _run_wave(self, specs: list[EpisodeSpec], actor: Actor) -> list[Episode]:
+        """Run episodes of distinct tasks in lockstep."""
         cpu = time.process_time()
-        env = self._env(spec.task)
-        raw = self.reset(spec.task, spec.seed)
-        step = actor.episode(spec.task, spec.seed, spec.stochastic)
-        horizon = self.config.horizon
-        states = np.empty((horizon, self.config.state_dim), np.float32)
-        actions = np.empty((horizon, ACTION_DIM), np.float32)
-        success = False
-        sim = act = 0.0
-        length = 0
-        while length < horizon:
-            state = self.state(raw)
-            t0 = time.perf_counter()
-            action = np.clip(np.asarray(step(raw, state), np.float32), -1.0, 1.0)
-            t1 = time.perf_counter()
-            raw, _, _, _, info = env.step(action)
-            sim += time.perf_counter() - t1
-            act += t1 - t0
-            states[length], actions[length] = state, action
-            length += 1
-            if info["success"]:
-                success = True
+        n, horizon = len(specs), self.config.horizon
+        envs = [self._env(s.task) for s in specs]
+        raws = [self.reset(s.task, s.seed) for s in specs]
+        batched = hasattr(actor, "mode_batch")
+        steps = [
+            None if batched and not s.stochastic else actor.episode(s.task, s.seed, s.stochastic)
+            for s in specs
+        ]
+        tasks = np.array([s.task for s in specs])
+        states = np.empty((n, horizon, self.config.state_dim), np.float32)
+        actions = np.empty((n, horizon, ACTION_DIM), np.float32)
+        lengths = np.zeros(n, np.int64)
+        success = np.zeros(n, bool)
+        sim, act = np.zeros(n), np.zeros(n)
+        active = list(range(n))
+        for t in range(horizon):
+            if not active:
                 break
-        return Episode(
-            spec.task,
-            spec.seed,
-            states[:length].copy(),
-            actions[:length].copy(),
-            success,
-            sim,
-            act,
-            time.process_time() - cpu,
-        )
+            for i in active:
+                states[i, t] = self.state(raws[i])
+            t0 = time.perf_counter()
+            rows = [i for i in active if steps[i] is None]
+            if rows:
+                actions[rows, t] = actor.mode_batch(states[rows, t], tasks[rows])  # type: ignore[attr-defined]
+            for i in active:
+                if steps[i] is not None:
+                    actions[i, t] = steps[i](raws[i], states[i, t])  # type: ignore[misc]
+            np.clip(actions[active, t], -1.0, 1.0, out=actions[active, t])
+            share = (time.perf_counter() - t0) / len(active)
+            still = []
+            for i in active:
+                t1 = time.perf_counter()
+                raws[i], _, _, _, info = envs[i].step(actions[i, t])
+                sim[i] += time.perf_counter() - t1
+                act[i] += share
+                lengths[i] = t + 1
+                if info["success"]:
+                    success[i] = True
+                else:
+                    still.append(i)
+            active = still
+        cpu_share = (time.process_time() - cpu) / max(int(lengths.sum()), 1)
+        return [
+            Episode(
+                s.task,
+                s.seed,
+                states[i, : lengths[i]].copy(),
+                actions[i, : lengths[i]].copy(),
+                bool(success[i]),
+                float(sim[i]),
+                float(act[i]),
+                cpu_share * int(lengths[i]),
+            )
+            for i, s in enumerate(specs)
+        ]
 
     def first_state(self, task: int, seed: int) -> np.ndarray:
         """Return the state an episode of ``task`` from ``seed`` starts in (a reset, no step)."""
@@ -497,8 +555,7 @@ def _worker_init(config: EnvConfig) -> None:
 
 
 def _worker_run(actor: Actor, specs: list[EpisodeSpec]) -> list[Episode]:
-    tasks = _WORKER["tasks"]
-    return [tasks.run(spec, actor) for spec in specs]
+    return _WORKER["tasks"].run_many(specs, actor)
 
 
 def _worker_first_states(specs: list[EpisodeSpec]) -> list[np.ndarray]:
@@ -551,7 +608,7 @@ class Rollouts:
         """Run every episode of ``specs`` with ``actor``; results in the order of ``specs``."""
         specs = self._checked(specs)
         if self._local is not None:
-            return [self._local.run(s, actor) for s in specs]
+            return self._local.run_many(specs, actor)
         return self._spread(_worker_run, specs, actor)
 
     def first_states(self, specs: Sequence[EpisodeSpec]) -> list[np.ndarray]:

@@ -197,6 +197,13 @@ class PolicyActor:
 
         return step
 
+    def mode_batch(self, states: np.ndarray, tasks: np.ndarray) -> np.ndarray:
+        """Return the deterministic actions of a batch: states (n, S), tasks (n,) -> (n, A)."""
+        codes = np.eye(self.n_tasks, dtype=np.float32)[tasks]
+        obs = torch.from_numpy(np.concatenate([states, codes], axis=1))
+        with torch.no_grad():
+            return self.policy.mode(obs, torch.from_numpy(np.asarray(tasks, np.int64))).numpy()
+
     def __getstate__(self) -> dict[str, Any]:
         """Pickle the policy and the task count."""
         return {"policy": self.policy, "n_tasks": self.n_tasks}
