@@ -1,0 +1,1231 @@
+"""Active multi-task fine-tuning on Metaworld: a torch policy, scripted experts, the real selector.
+
+A torch MLP Gaussian policy on (state, one-hot task) (:mod:`~amf_selector.demo.metaworld_policy`)
+is pre-trained by behavioural cloning on expert demonstrations of only some of the tasks (the
+*mismatch*: the target is every task, uniformly), or of all of them (no mismatch). Then, for
+``--rounds`` rounds (20 by default, the paper's state-based protocol):
+
+1. the pool of trajectories so far (the demonstrations, and ``pool_rollouts`` sampled episodes of
+   the current policy per task) is embedded with every task: the loss gradient of the policy's
+   last layer (:class:`amf_selector.torch.Embedder`, ``expected`` label), and each trajectory's
+   log-likelihood under every task (:func:`amf_selector.torch.trajectory_log_likelihoods`);
+2. a pool request (:meth:`amf_selector.Client.rank_pool`) goes to the selector process, with the
+   demonstrations as conditioning; it answers with the task to demonstrate;
+3. Metaworld's scripted expert demonstrates it (one successful episode);
+4. the policy is fine-tuned on the fine-tuning demonstrations with the adaptive prior
+   ``pi = alpha(c) pi_theta + (1 - alpha(c)) pi_0`` (:class:`amf_selector.torch.AdaptivePrior`);
+5. success is measured on ``eval_episodes`` fixed episodes of every task.
+
+Strategies (:data:`STRATEGIES`): ``amf``; ``uniform``; ``rebalance`` (fewest demonstrations
+first, counting the privileged pre-training counts); ``vtl`` (variance reduction); and
+``amf-noprior`` (AMF, fine-tuning ``pi_theta`` alone). Every request goes to the real selector,
+the baselines included. All strategies of a seed start from the same pre-trained policy, draw
+the same expert episodes for the same task and are evaluated on the same episodes, so their
+differences are paired.
+
+Run ``python -m amf_selector.demo.metaworld --out DIR`` (``--help`` lists the options; it starts
+its own selector from ``$AMF_SELECTOR_BIN`` or the repository's ``target/release/amf-selector``
+unless ``--instance`` names a running one). It writes ``DIR/results.json`` (``runs`` with
+``setting``, ``strategy``, ``curve``, ``auc``, ``seeds``, ``demos_per_task`` and ``per_seed``),
+``DIR/success.png`` (success against demonstrations, 90% bootstrap bands) and prints the AUC
+table with paired differences. Every finished run is appended to ``DIR/runs.jsonl`` at once, and a
+second invocation with the same ``--out`` and configuration skips the runs found there, so an
+interrupted ``--full`` run continues where it stopped.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import hashlib
+import json
+import math
+import os
+import platform
+import sys
+import time
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+import amf_selector
+
+from ..process import selector_process
+from ..torch import AdaptivePrior, Embedder, GaussianNLL, trajectory_log_likelihoods
+from ._report import Progress, bootstrap_mean_ci, format_table, plot_success
+from .metaworld_env import (
+    TASK_SETS,
+    EnvConfig,
+    Episode,
+    EpisodeSpec,
+    ExpertActor,
+    Rollouts,
+    default_goal_mode,
+    episode_seed,
+    first_state_classifier,
+    observe,
+    resolve_tasks,
+)
+from .metaworld_policy import GaussianMLP, PolicyActor, fit
+
+__all__ = [
+    "STRATEGIES",
+    "LoopConfig",
+    "RunResult",
+    "Setting",
+    "main",
+    "run_experiment",
+]
+
+#: strategy name -> (selector objective, adaptive prior on?)
+STRATEGIES: dict[str, tuple[str, bool]] = {
+    "amf": ("amf", True),
+    "uniform": ("uniform", True),
+    "rebalance": ("rebalance", True),
+    "vtl": ("vtl", True),
+    "amf-noprior": ("amf", False),
+}
+#: The alpha logit that makes the mixture pi_theta alone (sigmoid(1e4) == 1 in float32).
+_NO_PRIOR_LOGIT = 1.0e4
+DEFAULT_SEEDS = 2
+FULL_SEEDS = 10
+
+
+@dataclass(frozen=True)
+class Setting:
+    """One experimental setting (a panel of the plot, a row of the table).
+
+    Attributes
+    ----------
+    name : str
+        Short name (``mt10/mismatch``).
+    env : EnvConfig
+        Tasks, horizon and goal mode.
+    pretrain : tuple of int
+        Tasks whose demonstrations pre-train the policy (indices into ``env.tasks``).
+    """
+
+    name: str
+    env: EnvConfig
+    pretrain: tuple[int, ...]
+
+    def __post_init__(self) -> None:
+        """Check the pre-training tasks."""
+        t = self.env.n_tasks
+        if not self.pretrain or any(not 0 <= c < t for c in self.pretrain):
+            raise ValueError(f"pretrain-tasks: need one or more task indices in 0..{t - 1}")
+        if len(set(self.pretrain)) != len(self.pretrain):
+            raise ValueError("pretrain-tasks: a task is given more than once")
+
+    @property
+    def mismatch(self) -> bool:
+        """Whether pre-training saw only some of the tasks."""
+        return len(self.pretrain) < self.env.n_tasks
+
+    def describe(self) -> str:
+        """Return a one-line description (the plot's panel title)."""
+        names = ", ".join(self.env.tasks[c].removesuffix("-v3") for c in self.pretrain)
+        seen = "all" if not self.mismatch else f"{len(self.pretrain)} of {self.env.n_tasks}"
+        text = f"{self.name}: pre-trained on {seen} tasks"
+        return text if not self.mismatch or len(names) > 60 else f"{text} ({names})"
+
+
+def make_setting(tasks: str, pretrain: str | None, horizon: int, goal: str | None) -> Setting:
+    """Build a setting from command-line values.
+
+    Parameters
+    ----------
+    tasks : str
+        A task set name or comma-separated task names (:func:`resolve_tasks`).
+    pretrain : str or None
+        ``half`` (default: the first ``T // 2`` tasks), ``all``, or comma-separated names (with
+        or without ``-v3``), each one of ``tasks``.
+    horizon : int
+        Episode horizon.
+    goal : str or None
+        Goal mode (default: :func:`default_goal_mode` of ``tasks``).
+    """
+    env = EnvConfig(tasks=tasks, horizon=horizon, goal=goal or default_goal_mode(tasks))
+    t = env.n_tasks
+    if pretrain in (None, "half"):
+        chosen = tuple(range(max(1, t // 2)))
+    elif pretrain == "all":
+        chosen = tuple(range(t))
+    else:
+        names = resolve_tasks(pretrain)
+        missing = [n for n in names if n not in env.tasks]
+        if missing:
+            raise ValueError(f"pretrain-tasks: {', '.join(missing)} not among the tasks")
+        chosen = tuple(env.tasks.index(n) for n in names)
+    label = tasks if tasks in TASK_SETS else f"{t} tasks"
+    kind = "mismatch" if len(chosen) < t else "no mismatch"
+    return Setting(f"{label}/{kind}", env, chosen)
+
+
+@dataclass(frozen=True)
+class LoopConfig:
+    """Everything one fine-tuning run depends on besides its setting, strategy and seed.
+
+    Attributes
+    ----------
+    rounds : int
+        Fine-tuning rounds R.
+    batch_size : int
+        Demonstrations per round B (the selector's greedy batch).
+    pretrain_demos : int
+        Expert demonstrations of each pre-training task.
+    hidden : tuple of int
+        Hidden widths of the MLP (the last is the head's input size H).
+    pretrain_steps, finetune_steps : int
+        Adam steps of pre-training and of each round's fine-tuning.
+    minibatch : int
+        Rows per Adam step.
+    pretrain_lr, finetune_lr, alpha_lr : float
+        Learning rates of pre-training, of ``pi_theta`` when fine-tuning, of the alpha logits.
+    alpha0, prior_strength : float
+        The adaptive prior (:class:`amf_selector.torch.AdaptivePrior`).
+    eval_episodes : int
+        Fixed deterministic episodes per task for the success rate.
+    pool_rollouts : int
+        Sampled episodes of the current policy per task that join the selector's pool.
+    state_stride : int
+        Every ``state_stride``-th state of a trajectory is embedded.
+    max_proxies : int
+        Proxy trajectories per task in the selector's candidates (the heaviest; 0: all).
+    noise_var, prior_var, temperature : float
+        rho^2, sigma_p^2 and the tempering of the importance weights.
+    label : str
+        Embedding label (``expected`` or ``sampled``).
+    """
+
+    rounds: int = 20
+    batch_size: int = 1
+    pretrain_demos: int = 10
+    hidden: tuple[int, ...] = (256, 128)
+    pretrain_steps: int = 3000
+    finetune_steps: int = 300
+    minibatch: int = 256
+    pretrain_lr: float = 1e-3
+    finetune_lr: float = 3e-4
+    alpha_lr: float = 0.05
+    alpha0: float = 0.2
+    prior_strength: float = 0.05
+    eval_episodes: int = 3
+    pool_rollouts: int = 1
+    state_stride: int = 8
+    max_proxies: int = 8
+    noise_var: float = 0.1
+    prior_var: float = 1.0
+    temperature: float = 0.02
+    label: str = "expected"
+
+    def __post_init__(self) -> None:
+        """Check ranges."""
+        for name in ("rounds", "batch_size", "pretrain_demos", "eval_episodes", "minibatch"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name.replace('_', '-')} must be >= 1")
+        for name in ("pretrain_steps", "finetune_steps", "pool_rollouts", "max_proxies"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name.replace('_', '-')} must be >= 0")
+        if self.state_stride < 1:
+            raise ValueError("state-stride must be >= 1")
+        if self.label not in ("expected", "sampled"):
+            raise ValueError(f"label must be expected or sampled; got {self.label!r}")
+        if not (self.temperature > 0 and self.noise_var > 0 and self.prior_var > 0):
+            raise ValueError("temperature, noise-var and prior-var must be > 0")
+
+
+# ----------------------------------------------------------------------------------------------
+# Expert demonstrations
+
+
+class ExpertSource:
+    """Successful expert demonstrations of each task, drawn on demand and kept.
+
+    The ``j``-th demonstration of task ``c`` is the ``j``-th successful episode of the seeds
+    ``episode_seed(seed, purpose, c, k)``, ``k = 0, 1, ...``: a fixed episode, the same for
+    every strategy that asks for it. Failed attempts are counted (the expert's measured success).
+
+    Parameters
+    ----------
+    rollouts : Rollouts
+        Where the episodes run.
+    seed : int
+        The experiment seed.
+    purpose : str
+        Separates the streams (``pretrain``, ``bank``).
+    max_attempts : int, optional
+        Attempts per requested demonstration before giving up (an expert that keeps failing).
+    """
+
+    def __init__(self, rollouts: Rollouts, seed: int, purpose: str, max_attempts: int = 10):
+        self.rollouts, self.seed, self.purpose = rollouts, seed, purpose
+        self.max_attempts = max_attempts
+        t = rollouts.config.n_tasks
+        self.demos: list[list[Episode]] = [[] for _ in range(t)]
+        self.attempts = np.zeros(t, np.int64)
+        self.seconds = self.cpu_seconds = 0.0
+        self.steps = 0
+
+    def ensure(self, wanted: dict[int, int]) -> None:
+        """Draw until task ``c`` has ``wanted[c]`` demonstrations (all tasks in one batch)."""
+        for _ in range(self.max_attempts):
+            specs = []
+            for c, n in wanted.items():
+                missing = n - len(self.demos[c])
+                start = int(self.attempts[c])
+                specs += [
+                    EpisodeSpec(c, episode_seed(self.seed, self.purpose, c, k))
+                    for k in range(start, start + max(missing, 0))
+                ]
+            if not specs:
+                return
+            t0 = time.perf_counter()
+            for episode in self.rollouts.run(specs, ExpertActor(self.rollouts.config.tasks)):
+                self.attempts[episode.task] += 1
+                self.cpu_seconds += episode.cpu_seconds
+                self.steps += episode.length
+                if episode.success:
+                    self.demos[episode.task].append(episode)
+            self.seconds += time.perf_counter() - t0
+        short = {c: n for c, n in wanted.items() if len(self.demos[c]) < n}
+        if short:
+            names = [self.rollouts.config.tasks[c] for c in short]
+            raise RuntimeError(f"the scripted expert keeps failing on {', '.join(names)}")
+
+    def get(self, task: int, index: int) -> Episode:
+        """Return demonstration ``index`` of ``task``."""
+        self.ensure({task: index + 1})
+        return self.demos[task][index]
+
+
+# ----------------------------------------------------------------------------------------------
+# The learner: policy, pool request, fine-tuning
+
+
+@dataclass
+class Timer:
+    """Seconds spent per stage of the loop, and counts of things done (steps)."""
+
+    seconds: dict[str, float] = field(default_factory=dict)
+    calls: dict[str, int] = field(default_factory=dict)
+    counts: dict[str, int] = field(default_factory=dict)
+
+    @contextmanager
+    def stage(self, name: str) -> Iterator[None]:
+        """Time a block."""
+        start = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.add(name, time.perf_counter() - start)
+
+    def add(self, name: str, seconds: float) -> None:
+        """Add a measured duration to a stage."""
+        self.seconds[name] = self.seconds.get(name, 0.0) + seconds
+        self.calls[name] = self.calls.get(name, 0) + 1
+
+    def count(self, name: str, n: int) -> None:
+        """Add ``n`` to a count."""
+        self.counts[name] = self.counts.get(name, 0) + int(n)
+
+
+def _rows(episodes: Sequence[Episode], n_tasks: int) -> tuple[torch.Tensor, ...]:
+    """Training rows (policy input, task, action) of every step of ``episodes``."""
+    states = np.concatenate([e.states for e in episodes])
+    tasks = np.concatenate([np.full(e.length, e.task) for e in episodes])
+    actions = np.concatenate([e.actions for e in episodes])
+    obs = observe(states, tasks, n_tasks)
+    return (
+        torch.from_numpy(obs),
+        torch.from_numpy(tasks.astype(np.int64)),
+        torch.from_numpy(actions),
+    )
+
+
+def _padded(episodes: Sequence[Episode]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """States (M, L, S), actions (M, L, A) and the step mask (M, L) of ``episodes``, zero-padded."""
+    steps = max(e.length for e in episodes)
+    m, s, a = len(episodes), episodes[0].states.shape[1], episodes[0].actions.shape[1]
+    states, actions = np.zeros((m, steps, s), np.float32), np.zeros((m, steps, a), np.float32)
+    mask = np.zeros((m, steps), bool)
+    for i, e in enumerate(episodes):
+        states[i, : e.length], actions[i, : e.length], mask[i, : e.length] = e.states, e.actions, 1
+    return torch.from_numpy(states), torch.from_numpy(actions), torch.from_numpy(mask)
+
+
+class Learner:
+    """The torch side of one setting: pre-training, the pool request, fine-tuning.
+
+    Parameters
+    ----------
+    setting : Setting
+        The tasks and pre-training tasks.
+    config : LoopConfig
+        The loop.
+    """
+
+    def __init__(self, setting: Setting, config: LoopConfig) -> None:
+        self.setting, self.config = setting, config
+        self.n_tasks = setting.env.n_tasks
+        self.gaussian = GaussianNLL()
+        self.timer = Timer()
+
+    def pretrain(self, demos: Sequence[Episode], seed: int) -> GaussianMLP:
+        """Behavioural cloning of a fresh policy on ``demos``: the frozen ``pi_0``."""
+        cfg, env = self.config, self.setting.env
+        torch.manual_seed(seed)
+        policy = GaussianMLP(env.obs_dim, hidden=cfg.hidden)
+        obs, _, actions = _rows(demos, self.n_tasks)
+        policy.set_normalizer(obs, env.state_dim)
+
+        def loss(rows: torch.Tensor) -> torch.Tensor:
+            return -self.gaussian.log_prob(policy(obs[rows]), actions[rows]).mean()
+
+        with self.timer.stage("pre-training"):
+            fit(
+                list(policy.parameters()),
+                loss,
+                obs.shape[0],
+                steps=cfg.pretrain_steps,
+                batch_size=cfg.minibatch,
+                lr=cfg.pretrain_lr,
+                seed=seed,
+            )
+        return policy.eval()
+
+    def mixture(self, prior: GaussianMLP, adaptive: bool) -> AdaptivePrior:
+        """Return the fine-tuned policy: ``pi_theta`` (a copy of ``prior``) mixed with ``prior``.
+
+        Without the adaptive prior alpha is pinned at 1 (``pi_theta`` alone) and not trained.
+        """
+        cfg = self.config
+        mixed = AdaptivePrior(
+            copy.deepcopy(prior),
+            self.n_tasks,
+            alpha0=cfg.alpha0,
+            strength=cfg.prior_strength,
+            prior=copy.deepcopy(prior),
+        )
+        if not adaptive:
+            with torch.no_grad():
+                mixed.alpha_logit.fill_(_NO_PRIOR_LOGIT)
+            mixed.alpha_logit.requires_grad_(False)
+        return mixed.eval()
+
+    def finetune(self, mixed: AdaptivePrior, demos: Sequence[Episode], adaptive: bool, seed: int):
+        """Continue training ``pi_theta`` (and alpha) on the fine-tuning demonstrations."""
+        cfg = self.config
+        obs, tasks, actions = _rows(demos, self.n_tasks)
+        theta = mixed.policy
+        if adaptive:
+
+            def loss(rows: torch.Tensor) -> torch.Tensor:
+                return mixed.loss(obs[rows], tasks[rows], actions[rows])
+
+            params: dict[str, Any] = {
+                "theta": list(theta.parameters()),
+                "alpha": [mixed.alpha_logit],
+            }
+            lr: dict[str, float] | float = {"theta": cfg.finetune_lr, "alpha": cfg.alpha_lr}
+        else:
+
+            def loss(rows: torch.Tensor) -> torch.Tensor:
+                return -self.gaussian.log_prob(theta(obs[rows]), actions[rows]).mean()
+
+            params, lr = {"theta": list(theta.parameters())}, {"theta": cfg.finetune_lr}
+        with self.timer.stage("fine-tuning"):
+            mixed.train()
+            fit(
+                params,
+                loss,
+                obs.shape[0],
+                steps=cfg.finetune_steps,
+                batch_size=cfg.minibatch,
+                lr=lr,
+                seed=seed,
+            )
+            mixed.eval()
+
+    def pool_arrays(
+        self, mixed: AdaptivePrior, demos: Sequence[Episode], rollouts: Sequence[Episode], seed: int
+    ) -> dict[str, np.ndarray]:
+        """Return the arrays of a pool request: the demonstrations, then the policy's rollouts.
+
+        Every ``state_stride``-th state of every trajectory, paired with every task, is embedded
+        (``pool_embeddings[c, s]``); the demonstrations' states paired with their own task are
+        the conditioning rows; ``traj_loglik[i, c]`` is the mixture's log-likelihood of
+        trajectory i's actions with its states re-paired with task c.
+        """
+        cfg, t = self.config, self.n_tasks
+        trajectories = [*demos, *rollouts]
+        sub = [e.states[:: cfg.state_stride] for e in trajectories]
+        lengths = np.array([len(x) for x in sub])
+        states = np.concatenate(sub)
+        s = states.shape[0]
+        pool_traj = np.repeat(np.arange(len(trajectories), dtype=np.uint32), lengths)
+        traj_task = np.array([e.task for e in trajectories], np.uint32)
+        embedder = Embedder(mixed.policy, "head", label=cfg.label)
+        d = embedder.n_parameters
+        embeddings = np.empty((t, s, d), np.float32)
+        with self.timer.stage("embeddings"):
+            obs = observe(states[None], np.arange(t)[:, None], t).reshape(t * s, -1)
+            embedder.write(
+                torch.from_numpy(obs),
+                out=embeddings.reshape(t * s, d),
+                seed=seed if cfg.label == "sampled" else None,
+            )
+        with self.timer.stage("log-likelihoods"):
+            padded_states, padded_actions, mask = _padded(trajectories)
+
+            def log_prob(x: torch.Tensor, c: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
+                codes = torch.nn.functional.one_hot(c, t).to(x.dtype)
+                return mixed.log_prob(torch.cat([x, codes], dim=1), c, a)
+
+            loglik = trajectory_log_likelihoods(
+                log_prob, padded_states, padded_actions, n_tasks=t, mask=mask
+            ).numpy()
+        demo_rows = np.flatnonzero(pool_traj < len(demos))
+        conditioning = embeddings[traj_task[pool_traj[demo_rows]], demo_rows]
+        return {
+            "pool_embeddings": embeddings,
+            "pool_traj": pool_traj,
+            "traj_task": traj_task,
+            "traj_loglik": loglik,
+            "conditioning": np.ascontiguousarray(conditioning),
+        }
+
+
+# ----------------------------------------------------------------------------------------------
+# One seed, one strategy
+
+
+@dataclass
+class SeedSetup:
+    """What every strategy of one seed of one setting shares."""
+
+    seed: int
+    prior: GaussianMLP
+    pretrain: list[Episode]
+    pretrain_counts: np.ndarray
+    pretrain_source: ExpertSource
+    bank: ExpertSource
+    eval_specs: list[EpisodeSpec]
+    initial_success: np.ndarray
+    initial_pool: list[Episode]
+
+    def expert_record(self) -> tuple[np.ndarray, np.ndarray]:
+        """Expert attempts and successes per task, over every episode the seed drew."""
+        sources = (self.pretrain_source, self.bank)
+        attempts = sum(s.attempts for s in sources)
+        successes = sum(np.array([len(d) for d in s.demos]) for s in sources)
+        return np.asarray(attempts), np.asarray(successes)
+
+
+@dataclass
+class RunResult:
+    """One strategy on one seed of one setting."""
+
+    setting: str
+    strategy: str
+    seed: int
+    initial_success: float
+    initial_success_per_task: list[float]
+    curve: list[float]
+    success_per_task: list[list[float]]
+    picks: list[list[int]]
+    effective_sample_size: list[list[float]]
+    alpha_final: list[float]
+    seconds: float
+    selector_seconds: float
+    expert_attempts: list[int] = field(default_factory=list)
+    expert_successes: list[int] = field(default_factory=list)
+    key: str = ""
+
+
+def _evaluate(
+    rollouts: Rollouts,
+    actor: PolicyActor,
+    eval_specs: list[EpisodeSpec],
+    pool_specs: list[EpisodeSpec],
+    timer: Timer,
+) -> tuple[np.ndarray, list[Episode]]:
+    """Success per task on the evaluation episodes, and the sampled pool episodes."""
+    with timer.stage("rollouts"):
+        episodes = rollouts.run([*eval_specs, *pool_specs], actor)
+    timer.add("rollout CPU in workers", sum(e.cpu_seconds for e in episodes))
+    timer.count("rollout steps", sum(e.length for e in episodes))
+    evaluated, pool = episodes[: len(eval_specs)], episodes[len(eval_specs) :]
+    t = rollouts.config.n_tasks
+    success = np.array([np.mean([e.success for e in evaluated if e.task == c]) for c in range(t)])
+    return success, pool
+
+
+def _pool_specs(setup_seed: int, stream: int, rnd: int, t: int, n: int) -> list[EpisodeSpec]:
+    return [
+        EpisodeSpec(c, episode_seed(setup_seed, "pool", stream, rnd, c, i), True)
+        for c in range(t)
+        for i in range(n)
+    ]
+
+
+def prepare_seed(learner: Learner, rollouts: Rollouts, seed: int) -> SeedSetup:
+    """Pre-train ``pi_0``, fix the evaluation episodes, evaluate ``pi_0`` once for all."""
+    cfg, setting = learner.config, learner.setting
+    t = setting.env.n_tasks
+    with learner.timer.stage("expert demonstrations"):
+        source = ExpertSource(rollouts, seed, "pretrain")
+        source.ensure({c: cfg.pretrain_demos for c in setting.pretrain})
+        pretrain = [e for c in setting.pretrain for e in source.demos[c][: cfg.pretrain_demos]]
+        bank = ExpertSource(rollouts, seed, "bank")
+        bank.ensure({c: 1 for c in range(t)})  # one per task up front: measures every expert
+    counts = np.zeros(t, np.uint32)
+    for c in setting.pretrain:
+        counts[c] = cfg.pretrain_demos
+    prior = learner.pretrain(pretrain, seed)
+    eval_specs = [
+        EpisodeSpec(c, episode_seed(seed, "eval", c, i))
+        for c in range(t)
+        for i in range(cfg.eval_episodes)
+    ]
+    mixed = learner.mixture(prior, adaptive=True)
+    success, pool = _evaluate(
+        rollouts,
+        PolicyActor(mixed, t),
+        eval_specs,
+        _pool_specs(seed, 0, 0, t, cfg.pool_rollouts),
+        learner.timer,
+    )
+    return SeedSetup(seed, prior, pretrain, counts, source, bank, eval_specs, success, pool)
+
+
+def run_strategy(
+    learner: Learner,
+    rollouts: Rollouts,
+    setup: SeedSetup,
+    strategy: str,
+    client: amf_selector.Client,
+    on_round: Any = None,
+) -> RunResult:
+    """Run the fine-tuning rounds of one strategy on one seed against the selector."""
+    cfg, setting = learner.config, learner.setting
+    t = setting.env.n_tasks
+    objective, adaptive = STRATEGIES[strategy]
+    stream = 1 + list(STRATEGIES).index(strategy)
+    start = time.perf_counter()
+    mixed = learner.mixture(setup.prior, adaptive)
+    counts = setup.pretrain_counts.copy()
+    used = np.zeros(t, np.int64)
+    ft_demos: list[Episode] = []
+    pool_rollouts = setup.initial_pool
+    curve, per_task, picks_log, ess_log = [], [], [], []
+    selector_seconds = 0.0
+    for rnd in range(cfg.rounds):
+        arrays = learner.pool_arrays(
+            mixed, [*setup.pretrain, *ft_demos], pool_rollouts, seed=setup.seed * 1000 + rnd
+        )
+        with learner.timer.stage("selector call"):
+            call = time.perf_counter()
+            ranking = client.rank_pool(
+                **arrays,
+                task_counts=counts,
+                objective=objective,
+                noise_var=cfg.noise_var,
+                prior_var=cfg.prior_var,
+                batch_size=cfg.batch_size,
+                seed=setup.seed * 1000 + rnd,
+                temperature=cfg.temperature,
+                max_proxies=cfg.max_proxies,
+            )
+            selector_seconds += time.perf_counter() - call
+        picks = [int(p) for p in ranking.picks]
+        picks_log.append(picks)
+        ess_log.append([float(e) for e in ranking.diagnostics.effective_sample_size])
+        with learner.timer.stage("expert demonstrations"):
+            for c in picks:
+                ft_demos.append(setup.bank.get(c, int(used[c])))
+                used[c] += 1
+                counts[c] += 1
+        learner.finetune(mixed, ft_demos, adaptive, seed=setup.seed * 1000 + rnd)
+        success, pool_rollouts = _evaluate(
+            rollouts,
+            PolicyActor(mixed, t),
+            setup.eval_specs,
+            _pool_specs(setup.seed, stream, rnd + 1, t, cfg.pool_rollouts),
+            learner.timer,
+        )
+        curve.append(float(success.mean()))
+        per_task.append([float(v) for v in success])
+        if on_round is not None:
+            on_round()
+    alpha = torch.sigmoid(mixed.alpha_logit.detach()).numpy()
+    return RunResult(
+        setting=setting.name,
+        strategy=strategy,
+        seed=setup.seed,
+        initial_success=float(setup.initial_success.mean()),
+        initial_success_per_task=[float(v) for v in setup.initial_success],
+        curve=curve,
+        success_per_task=per_task,
+        picks=picks_log,
+        effective_sample_size=ess_log,
+        alpha_final=[float(a) for a in alpha],
+        seconds=time.perf_counter() - start,
+        selector_seconds=selector_seconds,
+    )
+
+
+# ----------------------------------------------------------------------------------------------
+# The experiment: settings x seeds x strategies, checkpointed
+
+
+def run_key(setting: Setting, config: LoopConfig, seed: int, strategy: str) -> str:
+    """Return a stable key of one run: what it depends on, hashed (for resuming)."""
+    payload = json.dumps(
+        {
+            "setting": _jsonable(asdict(setting)),
+            "config": _jsonable(asdict(config)),
+            "seed": seed,
+            "strategy": strategy,
+        },
+        sort_keys=True,
+    )
+    return hashlib.sha256(payload.encode()).hexdigest()[:16]
+
+
+def load_checkpoint(path: Path) -> dict[str, dict[str, Any]]:
+    """Finished runs of ``path`` (one JSON record per line) by key; a torn last line is skipped."""
+    done: dict[str, dict[str, Any]] = {}
+    if not path.exists():
+        return done
+    for line in path.read_text(encoding="utf-8").splitlines():
+        try:
+            record = json.loads(line)
+        except json.JSONDecodeError:
+            continue  # the line an interrupted write left
+        if isinstance(record, dict) and "key" in record:
+            done[record["key"]] = record
+    return done
+
+
+def append_record(path: Path, record: dict[str, Any]) -> None:
+    """Append one JSON line to ``path``, after a newline if an interrupted write left none."""
+    with path.open("a+b") as f:
+        f.seek(0, os.SEEK_END)
+        if f.tell() > 0:
+            f.seek(-1, os.SEEK_END)
+            if f.read(1) != b"\n":
+                f.write(b"\n")
+        f.write(json.dumps(record).encode() + b"\n")
+        f.flush()
+        os.fsync(f.fileno())
+
+
+@dataclass
+class SettingReport:
+    """What a setting measured besides the runs: the experts and the first-state classifier."""
+
+    name: str
+    description: str
+    tasks: list[str]
+    goal: str
+    horizon: int
+    pretrain_tasks: list[str]
+    expert_success: list[float]
+    expert_attempts: list[int]
+    first_state_classifier: dict[str, Any]
+    timings: dict[str, float]
+    counts: dict[str, int]
+
+
+def run_experiment(
+    settings: Sequence[Setting],
+    config: LoopConfig,
+    seeds: Sequence[int],
+    strategies: Sequence[str],
+    instance: str,
+    *,
+    workers: int = 2,
+    checkpoint: Path | None = None,
+    progress: bool = True,
+    classifier_samples: int = 30,
+) -> tuple[list[RunResult | dict[str, Any]], list[SettingReport]]:
+    """Run every (setting, seed, strategy) against the selector ``instance``.
+
+    Runs already in ``checkpoint`` (same key) are taken from it; each new run is appended to it
+    as soon as it finishes.
+
+    Returns
+    -------
+    runs : list
+        :class:`RunResult` of new runs, dicts of runs loaded from the checkpoint.
+    reports : list of SettingReport
+        One per setting.
+    """
+    done = load_checkpoint(checkpoint) if checkpoint else {}
+    total = len(settings) * len(seeds) * len(strategies)
+    todo = [
+        (s, seed, strategy)
+        for s in settings
+        for seed in seeds
+        for strategy in strategies
+        if run_key(s, config, seed, strategy) not in done
+    ]
+    bar = Progress(len(todo) * config.rounds, label="metaworld ", enabled=progress)
+    if len(todo) < total:
+        print(f"resuming: {total - len(todo)} of {total} runs found in {checkpoint}", flush=True)
+    results: list[RunResult | dict[str, Any]] = []
+    reports = []
+    with amf_selector.Client(instance, timeout=300.0) as client:
+        for setting in settings:
+            learner = Learner(setting, config)
+            main_cpu = time.process_time()
+            with Rollouts(setting.env, workers) as rollouts:
+                for seed in seeds:
+                    keys = {st: run_key(setting, config, seed, st) for st in strategies}
+                    pending = [st for st in strategies if keys[st] not in done]
+                    results += [done[keys[st]] for st in strategies if keys[st] in done]
+                    if not pending:
+                        continue
+                    setup = prepare_seed(learner, rollouts, seed)
+                    for strategy in pending:
+                        result = run_strategy(
+                            learner, rollouts, setup, strategy, client, on_round=bar.update
+                        )
+                        result.key = keys[strategy]
+                        tried, succeeded = setup.expert_record()
+                        result.expert_attempts = [int(v) for v in tried]
+                        result.expert_successes = [int(v) for v in succeeded]
+                        results.append(result)
+                        if checkpoint is not None:
+                            append_record(checkpoint, _jsonable(asdict(result)))
+                    for source in (setup.pretrain_source, setup.bank):
+                        learner.timer.add("expert CPU in workers", source.cpu_seconds)
+                        learner.timer.count("expert steps", source.steps)
+                classifier = _classifier(rollouts, setting, classifier_samples)
+            learner.timer.add("main process CPU", time.process_time() - main_cpu)
+            attempts, successes = _expert_totals(results, setting)
+            rate = np.where(attempts > 0, successes / np.maximum(attempts, 1), np.nan)
+            reports.append(
+                SettingReport(
+                    name=setting.name,
+                    description=setting.describe(),
+                    tasks=list(setting.env.tasks),
+                    goal=setting.env.goal,
+                    horizon=setting.env.horizon,
+                    pretrain_tasks=[setting.env.tasks[c] for c in setting.pretrain],
+                    expert_success=[float(v) for v in rate],
+                    expert_attempts=[int(v) for v in attempts],
+                    first_state_classifier=asdict(classifier),
+                    timings={k: round(v, 3) for k, v in learner.timer.seconds.items()},
+                    counts=dict(learner.timer.counts),
+                )
+            )
+    bar.close()
+    return results, reports
+
+
+def _expert_totals(
+    results: Sequence[RunResult | dict[str, Any]], setting: Setting
+) -> tuple[np.ndarray, np.ndarray]:
+    """Expert attempts and successes per task, summed over the seeds of a setting.
+
+    Each run records its seed's expert episodes (the same for every strategy of the seed, after
+    the run; a strategy that asked for more demonstrations drew more), so each seed counts once,
+    with its largest record.
+    """
+    t = setting.env.n_tasks
+    best: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+    for r in results:
+        r = r if isinstance(r, dict) else asdict(r)
+        if r["setting"] != setting.name or not r.get("expert_attempts"):
+            continue
+        tried, succeeded = np.array(r["expert_attempts"]), np.array(r["expert_successes"])
+        if r["seed"] not in best or tried.sum() > best[r["seed"]][0].sum():
+            best[r["seed"]] = (tried, succeeded)
+    attempts = sum((b[0] for b in best.values()), np.zeros(t, np.int64))
+    successes = sum((b[1] for b in best.values()), np.zeros(t, np.int64))
+    return np.asarray(attempts), np.asarray(successes)
+
+
+def _classifier(rollouts: Rollouts, setting: Setting, n: int):
+    """Measure the first-state classifier of a setting's tasks (``n`` resets per task)."""
+    t = setting.env.n_tasks
+    specs = [
+        EpisodeSpec(c, episode_seed(0, "classifier", c, i)) for c in range(t) for i in range(n)
+    ]
+    states = rollouts.first_states(specs)
+    by_task = [
+        np.stack([x for x, sp in zip(states, specs, strict=True) if sp.task == c]) for c in range(t)
+    ]
+    return first_state_classifier(by_task, setting.env.tasks)
+
+
+# ----------------------------------------------------------------------------------------------
+# Summary
+
+
+def summarize(
+    results: Sequence[RunResult | dict[str, Any]],
+    settings: Sequence[Setting],
+    strategies: Sequence[str],
+) -> list[dict[str, Any]]:
+    """Group runs by (setting, strategy) into the ``runs`` entries of ``results.json``.
+
+    Each entry has ``setting``, ``strategy``, ``curve`` (mean success after each round),
+    ``auc`` (mean of the curve), ``seeds``, ``initial_success``, ``curve_ci90`` and ``auc_ci90``
+    (90% bootstrap intervals of the mean over seeds), ``demos_per_task`` (fine-tuning
+    demonstrations each task received, mean over seeds, in the setting's task order),
+    ``final_success_per_task`` and ``per_seed``.
+    """
+    records = [r if isinstance(r, dict) else _jsonable(asdict(r)) for r in results]
+    runs = []
+    for setting in settings:
+        t = setting.env.n_tasks
+        for strategy in strategies:
+            group = sorted(
+                (r for r in records if r["setting"] == setting.name and r["strategy"] == strategy),
+                key=lambda r: r["seed"],
+            )
+            if not group:
+                continue
+            curves = np.array([r["curve"] for r in group])
+            aucs = curves.mean(axis=1)
+            low, high = bootstrap_mean_ci(curves)
+            auc_low, auc_high = bootstrap_mean_ci(aucs)
+            demos = np.zeros((len(group), t))
+            for i, r in enumerate(group):
+                for picks in r["picks"]:
+                    np.add.at(demos[i], picks, 1)
+            final = np.mean([r["success_per_task"][-1] for r in group], axis=0)
+            runs.append(
+                {
+                    "setting": setting.name,
+                    "strategy": strategy,
+                    "objective": STRATEGIES[strategy][0],
+                    "adaptive_prior": STRATEGIES[strategy][1],
+                    "curve": [round(float(v), 6) for v in curves.mean(axis=0)],
+                    "auc": round(float(aucs.mean()), 6),
+                    "seeds": len(group),
+                    "initial_success": round(
+                        float(np.mean([r["initial_success"] for r in group])), 6
+                    ),
+                    "curve_ci90": [
+                        [round(float(v), 6) for v in low],
+                        [round(float(v), 6) for v in high],
+                    ],
+                    "auc_ci90": [round(float(auc_low), 6), round(float(auc_high), 6)],
+                    "demos_per_task": [round(float(v), 4) for v in demos.mean(axis=0)],
+                    "final_success_per_task": [round(float(v), 4) for v in final],
+                    "per_seed": [
+                        {
+                            "seed": r["seed"],
+                            "curve": r["curve"],
+                            "auc": round(float(np.mean(r["curve"])), 6),
+                            "initial_success": r["initial_success"],
+                            "initial_success_per_task": r.get("initial_success_per_task"),
+                            "picks": r["picks"],
+                            "demos_per_task": [int(v) for v in demos[i]],
+                            "success_per_task": r["success_per_task"],
+                            "effective_sample_size": r["effective_sample_size"],
+                            "alpha_final": r["alpha_final"],
+                            "seconds": round(r["seconds"], 3),
+                            "selector_seconds": round(r["selector_seconds"], 4),
+                        }
+                        for i, r in enumerate(group)
+                    ],
+                }
+            )
+    return runs
+
+
+def format_demos(runs: Sequence[dict[str, Any]], settings: Sequence[Setting]) -> str:
+    """Fine-tuning demonstrations per task (rows) and strategy (columns), mean over seeds.
+
+    One block per setting, with each task's final success under each strategy after a slash.
+    """
+    lines = []
+    for setting in settings:
+        rows = [r for r in runs if r["setting"] == setting.name]
+        if not rows:
+            continue
+        lines.append(
+            f"{setting.name}: demonstrations per task / final success, mean over seeds "
+            "(* = pre-trained)"
+        )
+        lines.append(f"{'task':<26}" + "".join(f"{r['strategy']:>14}" for r in rows))
+        for c, name in enumerate(setting.env.tasks):
+            mark = "*" if c in setting.pretrain else " "
+            cells = "".join(
+                f"{r['demos_per_task'][c]:>8.1f} /{r['final_success_per_task'][c]:>4.2f}"
+                for r in rows
+            )
+            lines.append(f"{mark}{name:<25}{cells}")
+    return "\n".join(lines)
+
+
+def _short(name: str) -> str:
+    return name.removesuffix("-v3")
+
+
+# ----------------------------------------------------------------------------------------------
+# Command line
+
+
+def _parser() -> argparse.ArgumentParser:
+    d = LoopConfig()
+    parser = argparse.ArgumentParser(
+        prog="python -m amf_selector.demo.metaworld",
+        description=(
+            "Active multi-task fine-tuning on Metaworld: a torch MLP Gaussian policy pre-trained "
+            "by behavioural cloning on some tasks, then one expert demonstration per round of "
+            "the task the real amf-selector picks (amf, uniform, rebalance with privileged "
+            "counts, vtl, amf without the adaptive prior). Writes DIR/results.json, "
+            "DIR/success.png and DIR/runs.jsonl (resumable) and prints the AUC table."
+        ),
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    add = parser.add_argument
+    add("--out", required=True, type=Path, metavar="DIR", help="output directory")
+    add(
+        "--full",
+        action="store_true",
+        help=f"the full configuration: both task sets, mismatch and no mismatch, {FULL_SEEDS} "
+        "seeds (hours; resumable)",
+    )
+    add(
+        "--tasks",
+        default="mt10",
+        help=f"a task set ({', '.join(TASK_SETS)}) or comma-separated Metaworld task names "
+        "(with or without -v3)",
+    )
+    add(
+        "--pretrain-tasks",
+        default="half",
+        help="tasks seen in pre-training: half (the first T//2), all (no mismatch), or names",
+    )
+    add("--goal", choices=("observed", "fixed"), help="goal mode (default: per task set)")
+    add("--horizon", type=int, default=150, help="steps per episode (at most)")
+    add(
+        "--seeds",
+        type=int,
+        default=None,
+        help=f"seeds (default {DEFAULT_SEEDS}; --full {FULL_SEEDS})",
+    )
+    add("--first-seed", type=int, default=0, help="seeds are first-seed, first-seed+1, ...")
+    add("--rounds", type=int, default=d.rounds, help="fine-tuning rounds R")
+    add("--batch-size", type=int, default=d.batch_size, help="demonstrations per round B")
+    add(
+        "--strategies",
+        default=",".join(STRATEGIES),
+        help=f"comma-separated, from {', '.join(STRATEGIES)}",
+    )
+    add("--policy", choices=("mlp",), default="mlp", help="the fine-tuned policy")
+    add("--pretrain-demos", type=int, default=d.pretrain_demos, help="demos per pre-training task")
+    add("--eval-episodes", type=int, default=d.eval_episodes, help="evaluation episodes per task")
+    add("--pool-rollouts", type=int, default=d.pool_rollouts, help="sampled rollouts per task")
+    add("--pretrain-steps", type=int, default=d.pretrain_steps, help="Adam steps of pre-training")
+    add("--finetune-steps", type=int, default=d.finetune_steps, help="Adam steps per round")
+    add("--hidden", default=",".join(map(str, d.hidden)), help="hidden widths of the MLP")
+    add("--state-stride", type=int, default=d.state_stride, help="embed every n-th state")
+    add(
+        "--max-proxies",
+        type=int,
+        default=d.max_proxies,
+        help="proxy trajectories per task (0: all)",
+    )
+    add("--noise-var", type=float, default=d.noise_var, help="rho^2")
+    add("--temperature", type=float, default=d.temperature, help="tempering of importance weights")
+    add("--label", choices=("expected", "sampled"), default=d.label, help="embedding label")
+    add("--workers", type=int, default=2, help="rollout worker processes (0: this process)")
+    add("--threads", type=int, default=1, help="torch threads of this process")
+    add("--instance", default=None, help="instance of a running `amf-selector serve`")
+    add("--selector-bin", type=Path, default=None, help="selector executable to start")
+    add("--fresh", action="store_true", help="ignore (and replace) DIR/runs.jsonl")
+    add("--quiet", action="store_true", help="no progress bar")
+    return parser
+
+
+def settings_from_args(args: argparse.Namespace) -> list[Setting]:
+    """Return the settings of a command line: ``--full`` gives four, else one."""
+    if args.full:
+        return [
+            make_setting(tasks, pretrain, args.horizon, None)
+            for tasks in ("mt10", "shared-scene")
+            for pretrain in ("half", "all")
+        ]
+    return [make_setting(args.tasks, args.pretrain_tasks, args.horizon, args.goal)]
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the experiment from the command line; return the exit status."""
+    parser = _parser()
+    args = parser.parse_args(argv)
+    strategies = [s.strip() for s in args.strategies.split(",") if s.strip()]
+    unknown = [s for s in strategies if s not in STRATEGIES]
+    if unknown or not strategies:
+        parser.error(f"--strategies: unknown {unknown}; known are {', '.join(STRATEGIES)}")
+    try:
+        settings = settings_from_args(args)
+        hidden = tuple(int(h) for h in args.hidden.split(","))
+        config = LoopConfig(
+            rounds=args.rounds,
+            batch_size=args.batch_size,
+            pretrain_demos=args.pretrain_demos,
+            hidden=hidden,
+            pretrain_steps=args.pretrain_steps,
+            finetune_steps=args.finetune_steps,
+            eval_episodes=args.eval_episodes,
+            pool_rollouts=args.pool_rollouts,
+            state_stride=args.state_stride,
+            max_proxies=args.max_proxies,
+            noise_var=args.noise_var,
+            temperature=args.temperature,
+            label=args.label,
+        )
+    except ValueError as err:
+        parser.error(str(err))
+    n_seeds = args.seeds if args.seeds is not None else FULL_SEEDS if args.full else DEFAULT_SEEDS
+    if n_seeds < 1:
+        parser.error("--seeds must be >= 1")
+    if args.workers < 0 or args.threads < 1:
+        parser.error("--workers must be >= 0 and --threads >= 1")
+    seeds = list(range(args.first_seed, args.first_seed + n_seeds))
+    torch.set_num_threads(args.threads)
+    args.out.mkdir(parents=True, exist_ok=True)
+    checkpoint = args.out / "runs.jsonl"
+    if args.fresh and checkpoint.exists():
+        checkpoint.unlink()
+    n_runs = len(settings) * len(seeds) * len(strategies)
+    print(
+        f"Metaworld: {', '.join(s.describe() for s in settings)}; {n_seeds} seeds x "
+        f"{config.rounds} rounds x {config.batch_size} demos; strategies {', '.join(strategies)} "
+        f"({n_runs} runs, {args.workers} rollout workers)",
+        flush=True,
+    )
+    start = time.perf_counter()
+    try:
+        with _selector_for(args) as instance:
+            results, reports = run_experiment(
+                settings,
+                config,
+                seeds,
+                strategies,
+                instance,
+                workers=args.workers,
+                checkpoint=checkpoint,
+                progress=not args.quiet,
+            )
+    except (FileNotFoundError, RuntimeError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 1
+    wall = time.perf_counter() - start
+    runs = summarize(results, settings, strategies)
+    payload = {
+        "runs": runs,
+        "settings": [_jsonable(asdict(r)) for r in reports],
+        "config": {
+            **_jsonable(asdict(config)),
+            "seeds": seeds,
+            "strategies": strategies,
+            "policy": args.policy,
+            "workers": args.workers,
+            "auc": "mean multi-task success after rounds 1..R",
+            "command": " ".join(["python -m amf_selector.demo.metaworld", *(argv or sys.argv[1:])]),
+        },
+        "timings": {"wall_seconds": round(wall, 3)},
+        "machine": _machine(),
+    }
+    results_path = args.out / "results.json"
+    results_path.write_text(json.dumps(payload, indent=1) + "\n", encoding="utf-8")
+    plot_path = args.out / "success.png"
+    titles = {s.name: s.describe() for s in settings}
+    plotted = plot_success(
+        runs,
+        strategies,
+        plot_path,
+        batch_size=config.batch_size,
+        group="setting",
+        panel_title=lambda k: titles.get(k, str(k)),
+        title="Metaworld",
+    )
+    print()
+    for report in reports:
+        experts = ", ".join(
+            f"{_short(n)} {v:.0%}" for n, v in zip(report.tasks, report.expert_success, strict=True)
+        )
+        c = report.first_state_classifier
+        print(f"{report.name}: expert success {experts}")
+        print(
+            f"{report.name}: task from the first state (1-NN) {c['accuracy']:.2f} raw, "
+            f"{c['accuracy_standardized']:.2f} standardised, chance {c['chance']:.2f}"
+        )
+    print()
+    print(
+        f"AUC = mean multi-task success over rounds 1..{config.rounds} ({n_seeds} seeds; "
+        "differences paired by seed, 90% bootstrap CI)"
+    )
+    print(
+        format_table(
+            runs,
+            strategies,
+            group="setting",
+            comparisons=("uniform", "rebalance", "vtl", "amf-noprior"),
+        )
+    )
+    print()
+    print(format_demos(runs, settings))
+    print(
+        f"\nwall time {wall:.1f} s; wrote {results_path}" + (f" and {plot_path}" if plotted else "")
+    )
+    return 0
+
+
+def _machine() -> dict[str, Any]:
+    cpu = platform.processor()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+        load = [float(v) for v in Path("/proc/loadavg").read_text().split()[:3]]
+    except OSError:
+        load = []
+    return {
+        "cpu": cpu,
+        "cores": os.cpu_count(),
+        "load_average_at_end": load,
+        "torch": torch.__version__,
+    }
+
+
+@contextmanager
+def _selector_for(args: argparse.Namespace) -> Iterator[str]:
+    if args.instance is not None:
+        yield args.instance
+    else:
+        with selector_process(args.selector_bin) as name:
+            yield name
+
+
+def _jsonable(value: Any) -> Any:
+    if isinstance(value, dict):
+        return {k: _jsonable(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_jsonable(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return _jsonable(value.tolist())
+    if isinstance(value, np.generic):
+        value = value.item()
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
+
+
+if __name__ == "__main__":
+    sys.exit(main())
