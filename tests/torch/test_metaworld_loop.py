@@ -84,6 +84,12 @@ def test_cli_runs_every_strategy_against_the_selector_and_resumes(tmp_path):
 
     # Interrupted after one run: the next invocation keeps it and runs the rest.
     (out / "runs.jsonl").write_text(lines[0] + "\n" + lines[1][:40])  # a torn second line
+    # The partial output of an interrupted run: what finished, summarized without a selector.
+    partial = _run(out, "--summarize")
+    assert partial.returncode == 0, partial.stdout + partial.stderr
+    assert "summarizing: 1 of 5 runs" in partial.stdout
+    (only,) = json.loads((out / "results.json").read_text())["runs"]
+    assert only["strategy"] == runs[0]["strategy"] and only["curve"] == runs[0]["curve"]
     again = _run(out)
     assert again.returncode == 0, again.stdout + again.stderr
     assert "resuming: 1 of 5 runs" in again.stdout
@@ -95,32 +101,18 @@ def test_cli_runs_every_strategy_against_the_selector_and_resumes(tmp_path):
     print(f"short loop: {elapsed:.0f} s")
 
 
-def test_bad_arguments_are_refused_with_the_option_named(tmp_path):
+def test_bad_arguments_are_refused_with_the_option_named(tmp_path, capsys):
     cases = [
         (["--strategies", "amf,oracle"], "--strategies: unknown ['oracle']"),
         (["--tasks", "reach,dor-open"], "tasks: unknown Metaworld task 'dor-open'"),
-        (
-            ["--pretrain-tasks", "window-open"],
-            "pretrain-tasks: window-open-v3 not among",
-        ),
+        (["--pretrain-tasks", "window-open"], "pretrain-tasks: window-open-v3 not among"),
         (["--rounds", "0"], "rounds must be >= 1"),
+        (["--summarize", "--fresh"], "--summarize reads DIR/runs.jsonl"),
     ]
     for extra, message in cases:
-        proc = subprocess.run(
-            [
-                sys.executable,
-                "-m",
-                "amf_selector.demo.metaworld",
-                "--out",
-                str(tmp_path),
-            ]
-            + ["--tasks", "reach,push", *extra],
-            cwd=REPO,
-            capture_output=True,
-            text=True,
-            timeout=120,
-        )
-        assert proc.returncode == 2 and message in proc.stderr, (extra, proc.stderr)
+        with pytest.raises(SystemExit) as exit_:
+            demo.main(["--out", str(tmp_path), "--tasks", "reach,push", *extra])
+        assert exit_.value.code == 2 and message in capsys.readouterr().err, extra
 
 
 def test_settings_and_config_are_checked():

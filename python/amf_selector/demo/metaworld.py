@@ -45,19 +45,20 @@ import platform
 import sys
 import time
 from collections.abc import Iterator, Sequence
-from contextlib import contextmanager
+from contextlib import contextmanager, nullcontext
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
+from tqdm import tqdm
 
 import amf_selector
 
 from ..process import selector_process
 from ..torch import AdaptivePrior, Embedder, GaussianNLL, trajectory_log_likelihoods
-from ._report import Progress, bootstrap_mean_ci, format_table, plot_success
+from ._report import bootstrap_mean_ci, format_table, plot_success
 from .metaworld_env import (
     TASK_SETS,
     EnvConfig,
@@ -748,7 +749,7 @@ def run_experiment(
     config: LoopConfig,
     seeds: Sequence[int],
     strategies: Sequence[str],
-    instance: str,
+    instance: str | None,
     *,
     workers: int = 2,
     checkpoint: Path | None = None,
@@ -758,7 +759,8 @@ def run_experiment(
     """Run every (setting, seed, strategy) against the selector ``instance``.
 
     Runs already in ``checkpoint`` (same key) are taken from it; each new run is appended to it
-    as soon as it finishes.
+    as soon as it finishes. With ``instance=None`` nothing new runs: the result is what the
+    checkpoint holds (the partial output of an interrupted or still running experiment).
 
     Returns
     -------
@@ -776,12 +778,22 @@ def run_experiment(
         for strategy in strategies
         if run_key(s, config, seed, strategy) not in done
     ]
-    bar = Progress(len(todo) * config.rounds, label="metaworld ", enabled=progress)
-    if len(todo) < total:
+    if instance is None:
+        print(f"summarizing: {total - len(todo)} of {total} runs found in {checkpoint}", flush=True)
+        todo = []
+    elif len(todo) < total:
         print(f"resuming: {total - len(todo)} of {total} runs found in {checkpoint}", flush=True)
+    bar = tqdm(
+        total=len(todo) * config.rounds,
+        desc="metaworld",
+        unit="round",
+        disable=not progress,
+        file=sys.stderr,
+    )
     results: list[RunResult | dict[str, Any]] = []
     reports = []
-    with amf_selector.Client(instance, timeout=300.0) as client:
+    client_or_none = amf_selector.Client(instance, timeout=300.0) if instance else nullcontext()
+    with client_or_none as client:
         for setting in settings:
             learner = Learner(setting, config)
             main_cpu = time.process_time()
@@ -790,7 +802,7 @@ def run_experiment(
                     keys = {st: run_key(setting, config, seed, st) for st in strategies}
                     pending = [st for st in strategies if keys[st] not in done]
                     results += [done[keys[st]] for st in strategies if keys[st] in done]
-                    if not pending:
+                    if not pending or client is None:
                         continue
                     setup = prepare_seed(learner, rollouts, seed)
                     for strategy in pending:
@@ -1047,6 +1059,12 @@ def _parser() -> argparse.ArgumentParser:
     add("--instance", default=None, help="instance of a running `amf-selector serve`")
     add("--selector-bin", type=Path, default=None, help="selector executable to start")
     add("--fresh", action="store_true", help="ignore (and replace) DIR/runs.jsonl")
+    add(
+        "--summarize",
+        action="store_true",
+        help="run nothing: write results.json, success.png and the table from the runs "
+        "DIR/runs.jsonl holds (the partial output of an interrupted or running experiment)",
+    )
     add("--quiet", action="store_true", help="no progress bar")
     return parser
 
@@ -1099,6 +1117,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     torch.set_num_threads(args.threads)
     args.out.mkdir(parents=True, exist_ok=True)
     checkpoint = args.out / "runs.jsonl"
+    if args.summarize and args.fresh:
+        parser.error("--summarize reads DIR/runs.jsonl: it cannot be combined with --fresh")
     if args.fresh and checkpoint.exists():
         checkpoint.unlink()
     n_runs = len(settings) * len(seeds) * len(strategies)
@@ -1124,6 +1144,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (FileNotFoundError, RuntimeError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 1
+    if not results:
+        print(f"error: no finished run in {checkpoint}", file=sys.stderr)
+        return 1
     wall = time.perf_counter() - start
     runs = summarize(results, settings, strategies)
     payload = {
@@ -1139,6 +1162,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             "command": " ".join(["python -m amf_selector.demo.metaworld", *(argv or sys.argv[1:])]),
         },
         "timings": {"wall_seconds": round(wall, 3)},
+        "summarized_from_checkpoint": args.summarize,
         "machine": _machine(),
     }
     results_path = args.out / "results.json"
@@ -1156,6 +1180,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     print()
     for report in reports:
+        if not sum(report.expert_attempts):
+            continue  # a setting of which no run has finished yet (--summarize)
         experts = ", ".join(
             f"{_short(n)} {v:.0%}" for n, v in zip(report.tasks, report.expert_success, strict=True)
         )
@@ -1205,8 +1231,10 @@ def _machine() -> dict[str, Any]:
 
 
 @contextmanager
-def _selector_for(args: argparse.Namespace) -> Iterator[str]:
-    if args.instance is not None:
+def _selector_for(args: argparse.Namespace) -> Iterator[str | None]:
+    if args.summarize:
+        yield None  # nothing runs, so no selector
+    elif args.instance is not None:
         yield args.instance
     else:
         with selector_process(args.selector_bin) as name:
