@@ -216,7 +216,7 @@ class LoopConfig:
     alpha_lr: float = 0.05
     alpha0: float = 0.2
     prior_strength: float = 0.05
-    eval_episodes: int = 3
+    eval_episodes: int = 2
     pool_rollouts: int = 1
     state_stride: int = 8
     max_proxies: int = 8
