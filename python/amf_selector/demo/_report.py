@@ -197,7 +197,7 @@ def plot_success(
     fig, axes = plt.subplots(
         n_rows,
         n_cols,
-        figsize=(3.6 * n_cols, 3.0 * n_rows + 0.4),
+        figsize=(max(3.6 * n_cols, 6.4), 3.0 * n_rows + 0.4),  # room for the title
         sharey=True,
         squeeze=False,
     )

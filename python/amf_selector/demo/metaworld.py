@@ -43,6 +43,7 @@ import math
 import os
 import platform
 import sys
+import textwrap
 import time
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager, nullcontext
@@ -1175,7 +1176,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         plot_path,
         batch_size=config.batch_size,
         group="setting",
-        panel_title=lambda k: titles.get(k, str(k)),
+        panel_title=lambda k: textwrap.fill(titles.get(k, str(k)), 70),
         title="Metaworld",
     )
     print()
