@@ -464,7 +464,7 @@ class MetaworldTasks:
             for i in active:
                 if steps[i] is not None:
                     actions[i, t] = steps[i](raws[i], states[i, t])  # type: ignore[misc]
-            np.clip(actions[active, t], -1.0, 1.0, out=actions[active, t])
+            actions[active, t] = np.clip(actions[active, t], -1.0, 1.0)  # (a fancy index copies)
             share = (time.perf_counter() - t0) / len(active)
             still = []
             for i in active:
