@@ -6,8 +6,8 @@ use crate::limits::{Limits, ParamDefaults};
 use crate::sections::{Section, SectionTable};
 use crate::view::{
     ConditioningPairs, GpParams, GpRequestView, Kernel, MatrixView, Objective, PoolParams,
-    PoolRequestView, RankParams, RankRequestView, TrajectoryPool, DEFAULT_STATE_LENGTHSCALE,
-    DEFAULT_TASK_LENGTHSCALE,
+    PoolRequestView, ProductPrecision, RankParams, RankRequestView, TrajectoryPool,
+    DEFAULT_STATE_LENGTHSCALE, DEFAULT_TASK_LENGTHSCALE,
 };
 use crate::wire::{
     ErrorCode, FieldId, RequestHeader, RequestKind, PROTOCOL_VERSION, REQUEST_MAGIC,
@@ -84,7 +84,10 @@ pub fn fields_of(kind: RequestKind) -> &'static [FieldId] {
         RequestKind::SessionOpen => SESSION_OPEN_FIELDS,
         RequestKind::SessionAppend => SESSION_APPEND_FIELDS,
         RequestKind::SessionRank => SESSION_RANK_FIELDS,
-        RequestKind::Ping | RequestKind::SessionClose => &[],
+        RequestKind::ShardOpen => crate::shard::SHARD_OPEN_FIELDS,
+        RequestKind::ShardPoolOpen => crate::shard::SHARD_POOL_OPEN_FIELDS,
+        RequestKind::ShardStep => crate::shard::SHARD_STEP_FIELDS,
+        RequestKind::Ping | RequestKind::SessionClose | RequestKind::ShardClose => &[],
     }
 }
 
@@ -119,7 +122,7 @@ pub fn decode_request<'a>(
 ) -> Result<RankRequestView<'a>, WireError> {
     let table = open_request(header, payload, limits, RequestKind::Rank)?;
     let params = check_params(header, limits, defaults)?;
-    rank_body(&table, params, limits, None)
+    rank_body(&table, params, limits, None, Rows::AtLeastOne)
 }
 
 /// Checks a `session_rank` request completely (its rank body must have the session's `dim`)
@@ -135,7 +138,7 @@ pub fn decode_session_rank<'a>(
 ) -> Result<RankRequestView<'a>, WireError> {
     let table = open_request(header, payload, limits, RequestKind::SessionRank)?;
     let params = check_params(header, limits, defaults)?;
-    rank_body(&table, params, limits, Some(dim))
+    rank_body(&table, params, limits, Some(dim), Rows::AtLeastOne)
 }
 
 /// Where a session's kernel normaliser κ comes from (fixed at open).
@@ -298,20 +301,29 @@ fn session_matrix<'a>(
     matrix_named(s, Some((dim, "the session's rows")), limits)
 }
 
+/// How many target rows (or, for pools, states and trajectories) a request must have: one
+/// host's shard of a sharded ranking may have none.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) enum Rows {
+    AtLeastOne,
+    MayBeEmpty,
+}
+
 /// The body of a `rank` (or, without conditioning and with the session's `dim`, of a
-/// `session_rank`) request.
-fn rank_body<'a>(
+/// `session_rank`; or, with `targets` that may be empty, of a `shard_open`) request.
+pub(crate) fn rank_body<'a>(
     table: &SectionTable<'a>,
     params: RankParams,
     limits: &Limits,
     session_dim: Option<usize>,
+    target_rows: Rows,
 ) -> Result<RankRequestView<'a>, WireError> {
     let targets = match session_dim {
         None => matrix(table.require(FieldId::Targets)?, None, limits)?,
         Some(d) => session_matrix(table.require(FieldId::Targets)?, d, limits)?,
     };
     let dim = targets.cols;
-    if targets.rows == 0 {
+    if targets.rows == 0 && target_rows == Rows::AtLeastOne {
         return fail(
             ErrorCode::BadShape,
             FieldId::Targets,
@@ -405,7 +417,7 @@ fn rank_body<'a>(
 
 /// Checks the envelope, that the header is of `kind`, and the section table, which may only
 /// hold arrays of `kind`.
-fn open_request<'a>(
+pub(crate) fn open_request<'a>(
     header: &'a RequestHeader,
     payload: &'a [u8],
     limits: &Limits,
@@ -460,6 +472,18 @@ pub fn decode_pool_request<'a>(
 ) -> Result<PoolRequestView<'a>, WireError> {
     let table = open_request(header, payload, limits, RequestKind::Pool)?;
     let params = check_params(header, limits, defaults)?;
+    pool_body(header, &table, params, limits, Rows::AtLeastOne)
+}
+
+/// The body of a `pool` request (or, with a pool that may have no states and no
+/// trajectories, of a `shard_pool_open`).
+pub(crate) fn pool_body<'a>(
+    header: &RequestHeader,
+    table: &SectionTable<'a>,
+    params: RankParams,
+    limits: &Limits,
+    pool_rows: Rows,
+) -> Result<PoolRequestView<'a>, WireError> {
     let pool = check_pool_params(header)?;
     let n_tasks = params.n_tasks as usize;
 
@@ -482,7 +506,7 @@ pub fn decode_pool_request<'a>(
             format!("pool_embeddings has T = {t} tasks (first dimension) but n_tasks is {n_tasks}: they must agree"),
         );
     }
-    if s == 0 {
+    if s == 0 && pool_rows == Rows::AtLeastOne {
         return fail(
             ErrorCode::BadShape,
             FieldId::PoolEmbeddings,
@@ -515,7 +539,7 @@ pub fn decode_pool_request<'a>(
             "pool_embeddings's shape disagrees with its length",
         )
     })?;
-    let trajectories = trajectory_pool(&table, n_states, n_tasks, limits)?;
+    let trajectories = trajectory_pool(table, n_states, n_tasks, limits, pool_rows)?;
     let conditioning = table
         .get(FieldId::Conditioning)
         .map(|s| matrix_named(s, Some((dim, "pool_embeddings")), limits))
@@ -579,7 +603,7 @@ pub fn decode_gp_request<'a>(
         limits,
     )?;
     let n_states = pool_states.rows;
-    let trajectories = trajectory_pool(&table, n_states, n_tasks, limits)?;
+    let trajectories = trajectory_pool(&table, n_states, n_tasks, limits, Rows::AtLeastOne)?;
     let conditioning = match (
         table.get(FieldId::ConditioningStates),
         table.get(FieldId::ConditioningTasks),
@@ -668,11 +692,12 @@ fn trajectory_pool<'a>(
     n_states: usize,
     n_tasks: usize,
     limits: &Limits,
+    pool_rows: Rows,
 ) -> Result<TrajectoryPool<'a>, WireError> {
     let section = table.require(FieldId::TrajTask)?;
     let traj_task = vector_u32(section, vector_len(section)?, "")?;
     let m = traj_task.len();
-    if m == 0 {
+    if m == 0 && pool_rows == Rows::AtLeastOne {
         return fail(
             ErrorCode::BadShape,
             FieldId::TrajTask,
@@ -890,7 +915,7 @@ pub fn check_envelope(header: &RequestHeader, limits: &Limits) -> Result<(), Wir
     Ok(())
 }
 
-fn check_params(
+pub(crate) fn check_params(
     header: &RequestHeader,
     limits: &Limits,
     defaults: &ParamDefaults,
@@ -943,6 +968,18 @@ fn check_params(
             ),
         );
     }
+    let precision = match header.precision {
+        0 => None,
+        code => Some(ProductPrecision::from_code(code).ok_or_else(|| {
+            WireError::new(
+                ErrorCode::BadParameter,
+                FieldId::Precision,
+                format!(
+                    "precision code {code} is unknown (0: the selector chooses, 1: f32, 2: f64)"
+                ),
+            )
+        })?),
+    };
     Ok(RankParams {
         objective,
         noise_var,
@@ -951,10 +988,11 @@ fn check_params(
         batch_size,
         seed: header.seed,
         n_tasks: header.n_tasks,
+        precision,
     })
 }
 
-fn vector_len(s: &Section<'_>) -> Result<usize, WireError> {
+pub(crate) fn vector_len(s: &Section<'_>) -> Result<usize, WireError> {
     match s.shape {
         [n] => Ok(*n as usize),
         other => fail(
@@ -982,7 +1020,11 @@ fn check_vector_shape(s: &Section<'_>, len: usize, what: &str) -> Result<(), Wir
     Ok(())
 }
 
-fn vector_u32<'a>(s: &Section<'a>, len: usize, what: &str) -> Result<&'a [u32], WireError> {
+pub(crate) fn vector_u32<'a>(
+    s: &Section<'a>,
+    len: usize,
+    what: &str,
+) -> Result<&'a [u32], WireError> {
     let data = s.u32()?;
     check_vector_shape(s, len, what)?;
     Ok(data)
@@ -1004,7 +1046,7 @@ fn matrix<'a>(
 
 /// A 2-D f32 section within the row and dimension limits; with `dim = Some((d, other))` it
 /// must have `d` columns like the array called `other`, else at least one column.
-fn matrix_named<'a>(
+pub(crate) fn matrix_named<'a>(
     s: &Section<'a>,
     dim: Option<(usize, &str)>,
     limits: &Limits,
@@ -1066,7 +1108,7 @@ fn matrix_named<'a>(
 
 /// First non-finite element, found with a branch-free pass per chunk so the common (clean) case
 /// runs at memory speed.
-fn check_finite(field: FieldId, data: &[f32]) -> Result<(), WireError> {
+pub(crate) fn check_finite(field: FieldId, data: &[f32]) -> Result<(), WireError> {
     const EXPONENT: u32 = 0x7f80_0000;
     for (chunk_index, chunk) in data.chunks(4096).enumerate() {
         let bad = chunk

@@ -10,7 +10,7 @@ use std::collections::BTreeMap;
 
 use crate::outcome::ComputeMode;
 use crate::service::ServiceNames;
-use crate::view::{Kernel, Objective};
+use crate::view::{Kernel, Objective, ProductPrecision};
 use crate::wire::*;
 
 /// One field of a `#[repr(C)]` struct.
@@ -55,6 +55,8 @@ pub struct WireLayout {
     pub modes: BTreeMap<&'static str, u32>,
     /// GP kernel profiles (header field `kernel`).
     pub kernels: BTreeMap<&'static str, u32>,
+    /// Cross-product precisions (header field `precision`; 0: the selector chooses).
+    pub precisions: BTreeMap<&'static str, u32>,
     /// Service names with `{instance}` where the instance name goes.
     pub services: ServiceNames,
 }
@@ -113,6 +115,9 @@ fn request_header() -> StructLayout {
             field!(RequestHeader, payload_bytes, "u64", 1),
             field!(RequestHeader, session_id, "u64", 1),
             field!(RequestHeader, kappa, "f64", 1),
+            field!(RequestHeader, ranking_id, "u64", 1),
+            field!(RequestHeader, precision, "u32", 1),
+            field!(RequestHeader, reserved, "u32", 1),
             field!(RequestHeader, sections, "SectionEntry", MAX_SECTIONS),
         ],
     }
@@ -136,6 +141,7 @@ fn response_header() -> StructLayout {
             field!(ResponseHeader, encode_seconds, "f64", 1),
             field!(ResponseHeader, payload_bytes, "u64", 1),
             field!(ResponseHeader, session_id, "u64", 1),
+            field!(ResponseHeader, ranking_id, "u64", 1),
             field!(ResponseHeader, message, "u8", MESSAGE_CAPACITY),
             field!(ResponseHeader, sections, "SectionEntry", MAX_SECTIONS),
         ],
@@ -177,6 +183,10 @@ pub fn wire_layout() -> WireLayout {
             .map(|m| (m.name(), m.code()))
             .collect(),
         kernels: Kernel::ALL.iter().map(|k| (k.name(), k.code())).collect(),
+        precisions: ProductPrecision::ALL
+            .iter()
+            .map(|p| (p.name(), p.code()))
+            .collect(),
         services: ServiceNames::template(),
     }
 }

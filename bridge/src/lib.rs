@@ -19,6 +19,7 @@ pub mod request;
 pub mod response;
 pub mod sections;
 pub mod service;
+pub mod shard;
 pub mod transport;
 pub mod view;
 pub mod wire;

@@ -80,3 +80,35 @@ impl Default for SessionLimits {
         }
     }
 }
+
+/// Bounds on the sharded rankings one selector holds between their steps (config table
+/// `[sharded]`).
+///
+/// A shard of a sharded ranking keeps the shared memory of the request that opened it (one of
+/// its client's `service.qos.max_active_requests_per_client` slots) and, between steps, its
+/// posterior, its target variances and, for pool rankings, the gathered candidate and
+/// conditioning rows. Those bytes count against `max_bytes`.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ShardLimits {
+    /// Sharded rankings open at once, over all clients (0 disables sharded rankings).
+    pub max_rankings: u32,
+    /// Sharded rankings one client may have open at once (below
+    /// `service.qos.max_active_requests_per_client`, whose slots their requests hold).
+    pub max_per_client: u32,
+    /// Bytes all open sharded rankings may hold between their steps.
+    pub max_bytes: u64,
+    /// A sharded ranking without a step for this many seconds is dropped.
+    pub idle_expiry_s: f64,
+}
+
+impl Default for ShardLimits {
+    fn default() -> Self {
+        Self {
+            max_rankings: 16,
+            max_per_client: 2,
+            max_bytes: 4 << 30,
+            idle_expiry_s: 600.0,
+        }
+    }
+}

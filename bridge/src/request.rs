@@ -2,7 +2,8 @@
 //! their encoding.
 
 use crate::sections::SectionWriter;
-use crate::view::{Kernel, Objective};
+use crate::shard::ShardIndex;
+use crate::view::{Kernel, Objective, ProductPrecision};
 use crate::wire::{FieldId, RequestHeader, RequestKind, PROTOCOL_VERSION, REQUEST_MAGIC};
 
 /// A row-major `rows × cols` f32 matrix.
@@ -36,6 +37,8 @@ pub struct RequestParams {
     /// `None`: one more than the largest task id in `block_task`/`target_tasks`, or the length
     /// of `task_counts`.
     pub n_tasks: Option<u32>,
+    /// Precision of the cross products; `None` lets the selector choose.
+    pub precision: Option<ProductPrecision>,
 }
 
 impl Default for RequestParams {
@@ -48,6 +51,7 @@ impl Default for RequestParams {
             batch_size: 1,
             seed: 0,
             n_tasks: None,
+            precision: None,
         }
     }
 }
@@ -67,6 +71,7 @@ impl RequestParams {
         h.batch_size = self.batch_size;
         h.n_tasks = n_tasks;
         h.normalize = u32::from(self.normalize);
+        h.precision = self.precision.map_or(0, ProductPrecision::code);
         h
     }
 }
@@ -110,7 +115,21 @@ impl RankRequest {
 
     /// Header and payload words, sections in the canonical order.
     pub fn encode(&self, request_id: u64) -> (RequestHeader, Vec<u64>) {
-        self.encode_kind(request_id, true)
+        self.encode_kind(request_id, true, |_| {})
+    }
+
+    /// A `shard_open` of this request as shard `shard`: its `targets` are that shard's rows,
+    /// the rest is the whole ranking's.
+    pub fn encode_shard_open(
+        &self,
+        request_id: u64,
+        shard: ShardIndex,
+    ) -> (RequestHeader, Vec<u64>) {
+        let (mut header, payload) = self.encode_kind(request_id, true, |w| {
+            w.push_u32(FieldId::ShardIndex, &[2], &[shard.index, shard.count]);
+        });
+        header.kind = RequestKind::ShardOpen.code();
+        (header, payload)
     }
 
     /// A `session_rank` of this request against session `session_id`: the same arrays but
@@ -120,13 +139,18 @@ impl RankRequest {
         request_id: u64,
         session_id: u64,
     ) -> (RequestHeader, Vec<u64>) {
-        let (mut header, payload) = self.encode_kind(request_id, false);
+        let (mut header, payload) = self.encode_kind(request_id, false, |_| {});
         header.kind = RequestKind::SessionRank.code();
         header.session_id = session_id;
         (header, payload)
     }
 
-    fn encode_kind(&self, request_id: u64, with_conditioning: bool) -> (RequestHeader, Vec<u64>) {
+    fn encode_kind(
+        &self,
+        request_id: u64,
+        with_conditioning: bool,
+        extra: impl FnOnce(&mut SectionWriter),
+    ) -> (RequestHeader, Vec<u64>) {
         let mut w = SectionWriter::new();
         let matrix = |w: &mut SectionWriter, field, m: &OwnedMatrix| {
             w.push_f32(field, &[m.rows, m.cols], &m.data)
@@ -158,6 +182,7 @@ impl RankRequest {
         if let Some(v) = &self.task_counts {
             w.push_u32(FieldId::TaskCounts, &[v.len()], v);
         }
+        extra(&mut w);
         let mut header = self.header(request_id);
         header.payload_bytes = w.payload_bytes();
         let (payload, sections, n_sections) = w.finish();
@@ -250,6 +275,27 @@ pub struct PoolRequest {
 impl PoolRequest {
     /// Header and payload words.
     pub fn encode(&self, request_id: u64) -> (RequestHeader, Vec<u64>) {
+        self.encode_with(request_id, |_| {})
+    }
+
+    /// A `shard_pool_open` of this pool as shard `shard`: its trajectories are that shard's.
+    pub fn encode_shard_open(
+        &self,
+        request_id: u64,
+        shard: ShardIndex,
+    ) -> (RequestHeader, Vec<u64>) {
+        let (mut header, payload) = self.encode_with(request_id, |w| {
+            w.push_u32(FieldId::ShardIndex, &[2], &[shard.index, shard.count]);
+        });
+        header.kind = RequestKind::ShardPoolOpen.code();
+        (header, payload)
+    }
+
+    fn encode_with(
+        &self,
+        request_id: u64,
+        extra: impl FnOnce(&mut SectionWriter),
+    ) -> (RequestHeader, Vec<u64>) {
         let mut w = SectionWriter::new();
         if let Some(c) = &self.conditioning {
             w.push_f32(FieldId::Conditioning, &[c.rows, c.cols], &c.data);
@@ -263,6 +309,7 @@ impl PoolRequest {
             &self.pool_embeddings,
         );
         self.trajectories.push(&mut w);
+        extra(&mut w);
         let mut header = self.params.header(request_id, self.pool_shape[0] as u32);
         header.kind = RequestKind::Pool.code();
         header.temperature = self.pool.temperature.unwrap_or(0.0);

@@ -14,7 +14,7 @@ pub fn is_response_field(field: FieldId) -> bool {
     (32..64).contains(&field.code())
 }
 
-fn empty_header(request_id: u64) -> ResponseHeader {
+pub(crate) fn empty_header(request_id: u64) -> ResponseHeader {
     let mut header: ResponseHeader = bytemuck::Zeroable::zeroed();
     header.magic = RESPONSE_MAGIC;
     header.protocol_version = PROTOCOL_VERSION;
@@ -180,7 +180,7 @@ pub fn decode_session_info(
 }
 
 /// Magic and status of a response: the selector's error as `Err`.
-fn check_answer_status(header: &ResponseHeader) -> Result<(), WireError> {
+pub(crate) fn check_answer_status(header: &ResponseHeader) -> Result<(), WireError> {
     if header.magic != RESPONSE_MAGIC {
         return fail(
             ErrorCode::BadMagic,

@@ -91,6 +91,45 @@ impl Objective {
     }
 }
 
+/// Precision of the N·R·d cross products, as a request asks for it (header field
+/// `precision`; 0 there leaves the choice to the selector).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ProductPrecision {
+    /// f32 products (relative score error ~1e-5; the selector's choice for large requests).
+    F32,
+    /// f64 products (scores to rounding in f64; ~2× the time of the largest phase).
+    F64,
+}
+
+impl ProductPrecision {
+    pub const ALL: [ProductPrecision; 2] = [ProductPrecision::F32, ProductPrecision::F64];
+
+    /// The wire code (header field `precision`; 0 means "the selector chooses").
+    pub fn code(self) -> u32 {
+        match self {
+            ProductPrecision::F32 => 1,
+            ProductPrecision::F64 => 2,
+        }
+    }
+
+    pub fn from_code(code: u32) -> Option<Self> {
+        Self::ALL.into_iter().find(|p| p.code() == code)
+    }
+
+    /// The lowercase name used in npz files and the Python client.
+    pub fn name(self) -> &'static str {
+        match self {
+            ProductPrecision::F32 => "f32",
+            ProductPrecision::F64 => "f64",
+        }
+    }
+
+    pub fn from_name(name: &str) -> Option<Self> {
+        Self::ALL.into_iter().find(|p| p.name() == name)
+    }
+}
+
 /// Scalar parameters of a `rank` request, already checked for range.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct RankParams {
@@ -107,6 +146,8 @@ pub struct RankParams {
     pub seed: u64,
     /// Number of tasks T (every task id is `< n_tasks`).
     pub n_tasks: u32,
+    /// Precision of the cross products; `None` lets the engine choose by size.
+    pub precision: Option<ProductPrecision>,
 }
 
 impl Default for RankParams {
@@ -119,6 +160,7 @@ impl Default for RankParams {
             batch_size: 1,
             seed: 0,
             n_tasks: 0,
+            precision: None,
         }
     }
 }

@@ -18,7 +18,7 @@ pub const REQUEST_MAGIC: u32 = u32::from_le_bytes(*b"AMFq");
 /// `b"AMFr"` read as a little-endian u32: the first field of every response header.
 pub const RESPONSE_MAGIC: u32 = u32::from_le_bytes(*b"AMFr");
 /// Bumped on every incompatible change of anything in this file.
-pub const PROTOCOL_VERSION: u32 = 2;
+pub const PROTOCOL_VERSION: u32 = 3;
 /// Capacity of a header's section table.
 pub const MAX_SECTIONS: usize = 16;
 /// Every section starts at a multiple of this many bytes from the payload start.
@@ -97,6 +97,14 @@ pub struct RequestHeader {
     /// `session_open`: an explicit kernel normaliser κ > 0 (0: none; κ then comes from the
     /// `targets` given at open, or is 1 with `normalize` 0). Ignored by every other kind.
     pub kappa: f64,
+    /// The sharded ranking a `shard_step` or `shard_close` continues (the id the answer to
+    /// `shard_open` or `shard_pool_open` carried); 0 for every other kind.
+    pub ranking_id: u64,
+    /// Precision of the cross products of the ranking kinds (`rank`, `pool`, `gp`,
+    /// `session_rank`, `shard_open`, `shard_pool_open`): 0 lets the selector choose (f32 for
+    /// large requests), 1 is f32, 2 is f64 (scores to ~1e-12 instead of ~1e-5 relative).
+    pub precision: u32,
+    pub reserved: u32,
     pub sections: [SectionEntry; MAX_SECTIONS],
 }
 
@@ -130,6 +138,9 @@ pub struct ResponseHeader {
     /// The session the request was about: the new id in the answer to `session_open`, the
     /// request's id for the other session kinds, 0 otherwise.
     pub session_id: u64,
+    /// The sharded ranking the request was about: the new id in the answer to `shard_open` and
+    /// `shard_pool_open`, the request's id for `shard_step` and `shard_close`, 0 otherwise.
+    pub ranking_id: u64,
     /// UTF-8 error message, NUL padded.
     pub message: [u8; MESSAGE_CAPACITY],
     pub sections: [SectionEntry; MAX_SECTIONS],
@@ -197,10 +208,24 @@ pub enum RequestKind {
     SessionRank,
     /// Closes session `session_id` and frees its memory.
     SessionClose,
+    /// Opens one shard of a sharded ranking (docs/sharded.md): a `rank` body whose `targets`
+    /// are this host's share of the target rows (possibly none), with the candidates and the
+    /// conditioning of the whole ranking, and `shard_index` (this shard's index, the number of
+    /// shards). The selector keeps the request's shared memory until the ranking ends; the
+    /// answer carries the new `ranking_id` and the first partial sums to reduce.
+    ShardOpen,
+    /// Opens one shard of a sharded pool ranking: a `pool` body whose trajectories are this
+    /// host's (possibly none), and `shard_index`.
+    ShardPoolOpen,
+    /// Continues sharded ranking `ranking_id` with the reductions over every shard of the
+    /// partials of the previous answer (`shard_step` says which step it answers).
+    ShardStep,
+    /// Ends sharded ranking `ranking_id` before its last step and frees it.
+    ShardClose,
 }
 
 impl RequestKind {
-    pub const ALL: [RequestKind; 8] = [
+    pub const ALL: [RequestKind; 12] = [
         RequestKind::Rank,
         RequestKind::Ping,
         RequestKind::Pool,
@@ -209,6 +234,10 @@ impl RequestKind {
         RequestKind::SessionAppend,
         RequestKind::SessionRank,
         RequestKind::SessionClose,
+        RequestKind::ShardOpen,
+        RequestKind::ShardPoolOpen,
+        RequestKind::ShardStep,
+        RequestKind::ShardClose,
     ];
     pub fn code(self) -> u32 {
         match self {
@@ -220,6 +249,10 @@ impl RequestKind {
             RequestKind::SessionAppend => 6,
             RequestKind::SessionRank => 7,
             RequestKind::SessionClose => 8,
+            RequestKind::ShardOpen => 9,
+            RequestKind::ShardPoolOpen => 10,
+            RequestKind::ShardStep => 11,
+            RequestKind::ShardClose => 12,
         }
     }
     pub fn from_code(code: u32) -> Option<Self> {
@@ -235,6 +268,10 @@ impl RequestKind {
             RequestKind::SessionAppend => "session_append",
             RequestKind::SessionRank => "session_rank",
             RequestKind::SessionClose => "session_close",
+            RequestKind::ShardOpen => "shard_open",
+            RequestKind::ShardPoolOpen => "shard_pool_open",
+            RequestKind::ShardStep => "shard_step",
+            RequestKind::ShardClose => "shard_close",
         }
     }
     /// Whether this kind is about a stateful session.
@@ -245,6 +282,16 @@ impl RequestKind {
                 | RequestKind::SessionAppend
                 | RequestKind::SessionRank
                 | RequestKind::SessionClose
+        )
+    }
+    /// Whether this kind is about a sharded ranking.
+    pub fn is_shard(self) -> bool {
+        matches!(
+            self,
+            RequestKind::ShardOpen
+                | RequestKind::ShardPoolOpen
+                | RequestKind::ShardStep
+                | RequestKind::ShardClose
         )
     }
     pub fn from_name(name: &str) -> Option<Self> {
@@ -294,6 +341,15 @@ field_ids! {
     TaskFeatures = 16, "task_features";
     ConditioningStates = 17, "conditioning_states";
     ConditioningTasks = 18, "conditioning_tasks";
+    // Request arrays of the sharded kinds (docs/sharded.md).
+    ShardIndex = 19, "shard_index";
+    ShardStep = 20, "shard_step";
+    ReducedSum = 21, "reduced_sum";
+    ReducedMax = 22, "reduced_max";
+    GatheredValues = 23, "gathered_values";
+    GatheredValueCounts = 24, "gathered_value_counts";
+    GatheredRows = 25, "gathered_rows";
+    GatheredRowCounts = 26, "gathered_row_counts";
     // Response arrays.
     RankingTask = 32, "ranking_task";
     RankingScore = 33, "ranking_score";
@@ -312,6 +368,13 @@ field_ids! {
     SessionKappa = 44, "session_kappa";
     SessionRows = 45, "session_rows";
     SessionBytes = 46, "session_bytes";
+    // Response arrays of the sharded kinds: what the next `shard_step` answers and the
+    // partials each shard contributes to it.
+    ShardNextStep = 50, "shard_next_step";
+    PartialSum = 51, "partial_sum";
+    PartialMax = 52, "partial_max";
+    PartialValues = 53, "partial_values";
+    PartialRows = 54, "partial_rows";
     // Header fields and parameters, named by errors.
     Header = 64, "header";
     Payload = 65, "payload";
@@ -330,6 +393,8 @@ field_ids! {
     TaskLengthscale = 78, "task_lengthscale";
     SessionId = 79, "session_id";
     Kappa = 80, "kappa";
+    RankingId = 81, "ranking_id";
+    Precision = 82, "precision";
 }
 
 macro_rules! error_codes {
@@ -369,6 +434,9 @@ error_codes! {
     Internal = 15, "internal", "the selector failed internally; the request was not answered with a result";
     UnknownSession = 16, "unknown_session", "the session is not open on this selector: closed, expired, dropped with its client, or lost when the selector restarted";
     NotSessionOwner = 17, "not_session_owner", "the session belongs to another client";
+    UnknownRanking = 18, "unknown_ranking", "the sharded ranking is not open on this selector: finished, closed, failed, expired, dropped with its client, or lost when the selector restarted";
+    NotRankingOwner = 19, "not_ranking_owner", "the sharded ranking belongs to another client";
+    OutOfSequence = 20, "out_of_sequence", "a shard_step answers another step than the one the sharded ranking is at (a step repeated, skipped or sent to the wrong selector)";
 }
 
 // iceoryx2 initialises user headers with `Default` when it loans a sample.

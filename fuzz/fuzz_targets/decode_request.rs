@@ -1,7 +1,7 @@
 //! Request validation of every kind (`decode_request`, `decode_pool_request`,
-//! `decode_gp_request`, `decode_ping`, the `decode_session_*` family) under the default and
-//! under tight limits: never panics, and whatever it accepts satisfies the contract's
-//! invariants.
+//! `decode_gp_request`, `decode_ping`, the `decode_session_*` and `decode_shard_*` families)
+//! under the default and under tight limits: never panics, and whatever it accepts satisfies
+//! the contract's invariants.
 #![no_main]
 
 use amf_bridge::decode::{
@@ -9,6 +9,9 @@ use amf_bridge::decode::{
     decode_session_close, decode_session_open, decode_session_rank, KappaSource,
 };
 use amf_bridge::limits::{Limits, ParamDefaults};
+use amf_bridge::shard::{
+    decode_shard_close, decode_shard_open, decode_shard_pool_open, decode_shard_step,
+};
 use amf_bridge::wire::RequestHeader;
 use amf_fuzz::{bytes, check_matrix, contiguous, ids_below, split, within};
 use libfuzzer_sys::fuzz_target;
@@ -93,6 +96,51 @@ fuzz_target!(|data: &[u8]| {
             assert!(v.gp.state_lengthscale > 0.0 && v.gp.task_lengthscale > 0.0);
         }
         let _ = decode_session_close(&header, payload, &limits);
+        let _ = decode_shard_close(&header, payload, &limits);
+        if let Ok(v) = decode_shard_open(&header, payload, &limits, &defaults) {
+            assert!(v.shard.index < v.shard.count);
+            let r = v.request;
+            check_matrix(&r.targets, payload);
+            check_matrix(&r.candidates, payload);
+            check_matrix(&r.conditioning, payload);
+            assert!(r.candidates.rows >= 1 && r.targets.cols >= 1);
+            assert_eq!(r.candidates.cols, r.targets.cols);
+            contiguous(r.candidate_block, r.block_task.len());
+            ids_below(r.block_task, r.params.n_tasks as usize);
+            if let Some(tt) = r.target_tasks {
+                assert_eq!(tt.len(), r.targets.rows);
+                ids_below(tt, r.params.n_tasks as usize);
+            }
+        }
+        if let Ok(v) = decode_shard_pool_open(&header, payload, &limits, &defaults) {
+            assert!(v.shard.index < v.shard.count);
+            let t = v.request.params.n_tasks as usize;
+            check_matrix(&v.request.pool_embeddings, payload);
+            assert_eq!(v.request.pool_embeddings.rows % t, 0);
+            let traj = &v.request.trajectories;
+            assert_eq!(traj.pool_traj.len(), v.request.pool_embeddings.rows / t);
+            contiguous(traj.pool_traj, traj.traj_task.len());
+            ids_below(traj.traj_task, t);
+        }
+        if let Ok(v) = decode_shard_step(&header, payload, &limits) {
+            assert!(v.sum.iter().chain(v.max).all(|x| x.is_finite()));
+            if let Some(g) = v.values {
+                let total: usize = g.counts.iter().map(|&c| c as usize).sum();
+                assert_eq!(total, g.data.len());
+                assert!(g.data.iter().all(|x| x.is_finite()));
+                for i in 0..=g.shards() {
+                    let _ = g.part(i);
+                }
+            }
+            if let Some(g) = v.rows {
+                let total: usize = g.counts.iter().map(|&c| c as usize).sum();
+                assert_eq!(total * g.width, g.data.len());
+                assert!(g.data.iter().all(|x| x.is_finite()));
+                for i in 0..=g.shards() {
+                    let _ = g.part(i);
+                }
+            }
+        }
         if let Ok(v) = decode_session_open(&header, payload, &limits, &defaults) {
             check_matrix(&v.conditioning, payload);
             assert!(v.conditioning.cols >= 1);

@@ -1,8 +1,10 @@
-//! The client's response decoder: never panics on any header and payload; an accepted answer
-//! is consistent (as many scores as ranked tasks, diagnostics of equal length).
+//! The client's response decoders (rankings, and the answers between two steps of a sharded
+//! ranking): never panic on any header and payload; an accepted answer is consistent (as many
+//! scores as ranked tasks, diagnostics of equal length, whole partial rows).
 #![no_main]
 
 use amf_bridge::response::{decode_answer, message_of};
+use amf_bridge::shard::decode_shard_progress;
 use amf_bridge::wire::ResponseHeader;
 use amf_fuzz::{bytes, split};
 use libfuzzer_sys::fuzz_target;
@@ -20,5 +22,11 @@ fuzz_target!(|data: &[u8]| {
             .iter()
             .enumerate()
             .all(|(i, d)| d.task as usize == i));
+    }
+    if let Ok(progress) = decode_shard_progress(&header, bytes(&words, len)) {
+        assert_eq!(header.status, 0);
+        if progress.row_width > 0 {
+            assert_eq!(progress.rows.len() % progress.row_width, 0);
+        }
     }
 });

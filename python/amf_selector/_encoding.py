@@ -35,6 +35,7 @@ from .wire import (
     Kind,
     Mode,
     Objective,
+    Precision,
     RequestHeader,
     ResponseHeader,
     SectionSpec,
@@ -60,6 +61,15 @@ KIND_REQUIRED: dict[Kind, tuple[str, ...]] = {
     Kind.SESSION_OPEN: ("conditioning",),
     Kind.SESSION_APPEND: ("conditioning",),
     Kind.SESSION_RANK: REQUIRED_ARRAYS,
+    Kind.SHARD_OPEN: (*REQUIRED_ARRAYS, "shard_index"),
+    Kind.SHARD_POOL_OPEN: (
+        "pool_embeddings",
+        "pool_traj",
+        "traj_task",
+        "traj_loglik",
+        "shard_index",
+    ),
+    Kind.SHARD_STEP: ("shard_step",),
 }
 #: Every request array name of any kind (names are shared only where the contract is).
 ALL_ARRAY_NAMES: tuple[str, ...] = tuple(
@@ -88,13 +98,21 @@ _SHAPE_TEXT = {
     "task_features": "(T, d_c)",
     "conditioning_states": "(n_D, d_s)",
     "conditioning_tasks": "(n_D,)",
+    "shard_index": "(2,)",
+    "shard_step": "(1,)",
+    "reduced_sum": "(n,)",
+    "reduced_max": "(n,)",
+    "gathered_values": "(n,)",
+    "gathered_value_counts": "(shards,)",
+    "gathered_rows": "(n, d)",
+    "gathered_row_counts": "(shards,)",
 }
 
 
 def expected_text(name: str) -> str:
     """Describe the contract of array ``name``, e.g. ``"float32 array of shape (N, d)"``."""
     spec = _SPECS[name]
-    kind = "float32" if spec.dtype is DType.F32 else "uint32"
+    kind = {DType.F32: "float32", DType.F64: "float64"}.get(spec.dtype, "uint32")
     return f"{kind} array of shape {_SHAPE_TEXT[name]}"
 
 
@@ -144,7 +162,7 @@ def as_array(name: str, value: Any) -> np.ndarray:
             f"{name} must be a {expected_text(name)}; got {array.ndim}-D shape {array.shape}"
         )
     kind = array.dtype.kind
-    if spec.dtype is DType.F32:
+    if spec.dtype in (DType.F32, DType.F64):
         if kind not in "fiu":
             raise ValueError(
                 f"{name} must be a {expected_text(name)} of real numbers; got dtype {array.dtype}"
@@ -206,7 +224,7 @@ def prepare_arrays(fields: Mapping[str, Any], kind: Kind = Kind.RANK) -> dict[st
                 raise ValueError(f"{name} is required: a {expected_text(name)}")
             continue
         array = as_array(name, value)
-        if kind is Kind.RANK and name == "conditioning" and array.shape[0] == 0:
+        if kind in (Kind.RANK, Kind.SHARD_OPEN) and name == "conditioning" and array.shape[0] == 0:
             continue
         arrays[name] = array
     return arrays
@@ -311,6 +329,7 @@ class RankParams:
     kernel: Kernel = Kernel.RBF
     state_lengthscale: float = 0.0
     task_lengthscale: float = 0.0
+    precision: Precision | None = None
 
 
 def check_int(name: str, value: Any, low: int, limit: int) -> int:
@@ -346,6 +365,14 @@ def check_kappa(kappa: Any) -> float:
     return number
 
 
+def _check_precision(precision: Any) -> Precision | None:
+    if precision is None or isinstance(precision, Precision):
+        return precision
+    if isinstance(precision, str):
+        return Precision(Precision.from_name(precision))
+    raise TypeError(f"precision must be 'f32', 'f64' or None; got {type(precision).__name__}")
+
+
 def _check_kernel(kernel: Any) -> Kernel:
     if isinstance(kernel, Kernel):
         return kernel
@@ -368,6 +395,7 @@ def make_params(
     kernel: str | Kernel = "rbf",
     state_lengthscale: float | None = None,
     task_lengthscale: float | None = None,
+    precision: str | Precision | None = None,
 ) -> RankParams:
     """Check that the scalar parameters can be encoded and return them.
 
@@ -401,6 +429,7 @@ def make_params(
         kernel=_check_kernel(kernel),
         state_lengthscale=_check_variance("state_lengthscale", state_lengthscale),
         task_lengthscale=_check_variance("task_lengthscale", task_lengthscale),
+        precision=_check_precision(precision),
     )
 
 
@@ -485,11 +514,13 @@ def write_header(
     *,
     session_id: int = 0,
     kappa: float = 0.0,
+    ranking_id: int = 0,
 ) -> None:
     """Fill a (possibly uninitialised) request header in place.
 
     ``session_id`` names the session of the session kinds; ``kappa`` is the explicit kernel
-    normaliser of ``session_open`` (0: none).
+    normaliser of ``session_open`` (0: none); ``ranking_id`` names the sharded ranking of
+    ``shard_step`` and ``shard_close``.
     """
     ctypes.memset(ctypes.addressof(header), 0, ctypes.sizeof(header))
     header.magic = REQUEST_MAGIC
@@ -512,6 +543,8 @@ def write_header(
     header.payload_bytes = layout.payload_bytes
     header.session_id = session_id
     header.kappa = kappa
+    header.ranking_id = ranking_id
+    header.precision = 0 if params.precision is None else int(params.precision)
     for entry, section in zip(header.sections, layout.sections, strict=False):
         entry.field = int(section.field)
         entry.dtype = int(section.dtype)
@@ -809,6 +842,102 @@ def decode_session_info(
         )
     except KeyError as err:
         raise ProtocolError(f"session answer lacks section {err.args[0].wire_name}") from err
+
+
+@dataclass(frozen=True, eq=False)
+class ShardProgress:
+    """An answer between two steps of a sharded ranking: what this shard contributes.
+
+    Attributes
+    ----------
+    ranking_id : int
+        The selector's id of the sharded ranking.
+    next_step : int
+        The step the next ``shard_step`` answers.
+    sum, max, values : numpy.ndarray of float64
+        Partials to add over the shards, to reduce with the maximum, and to gather in shard
+        order (copies).
+    rows : numpy.ndarray of float32, shape (n, d)
+        Rows to gather in shard order (a copy; ``(0, 0)`` when none).
+    compute : float
+        Seconds the selector spent on this step.
+    """
+
+    ranking_id: int
+    next_step: int
+    sum: np.ndarray
+    max: np.ndarray
+    values: np.ndarray
+    rows: np.ndarray
+    compute: float
+
+
+def decode_shard_answer(
+    header: ResponseHeader,
+    payload_address: int,
+    available_bytes: int | None,
+    *,
+    request_id: int,
+    round_trip: float,
+) -> ShardProgress | Ranking:
+    """Decode the answer to a sharded kind: a :class:`ShardProgress`, or (after the last step)
+    the :class:`Ranking`.
+
+    Raises
+    ------
+    ProtocolError
+        If the response is malformed.
+    RequestRejected
+        If the selector refused the request.
+    """
+    _check_envelope(header, request_id)
+    fields = {int(header.sections[i].field) for i in range(min(int(header.n_sections), MAX_SECTIONS))}
+    if int(Field.SHARD_NEXT_STEP) not in fields:
+        return decode_response(
+            header, payload_address, available_bytes, request_id=request_id, round_trip=round_trip
+        )
+    payload_bytes = int(header.payload_bytes)
+    if available_bytes is not None and payload_bytes > available_bytes:
+        raise ProtocolError(
+            f"response claims {payload_bytes} payload bytes but carries {available_bytes}"
+        )
+    arrays: dict[Field, np.ndarray] = {}
+    for i in range(int(header.n_sections)):
+        entry = header.sections[i]
+        try:
+            field = Field(entry.field)
+            dtype = DType(entry.dtype)
+        except ValueError as err:
+            raise ProtocolError(f"response section {i}: {err}") from err
+        if entry.ndim > MAX_NDIM:
+            raise ProtocolError(f"response section {field.wire_name} has ndim {entry.ndim}")
+        shape = tuple(int(entry.shape[k]) for k in range(entry.ndim))
+        nbytes = math.prod(shape) * dtype.itemsize
+        offset = int(entry.offset)
+        if nbytes != entry.nbytes or offset + nbytes > payload_bytes or offset % dtype.itemsize:
+            raise ProtocolError(
+                f"response section {field.wire_name}: offset {offset}, {entry.nbytes} bytes, "
+                f"shape {shape} do not fit a {payload_bytes}-byte payload"
+            )
+        raw = byte_view(payload_address + offset, nbytes)
+        arrays[field] = raw.view(dtype.numpy).reshape(shape).copy()
+
+    def vector(field: Field) -> np.ndarray:
+        array = arrays.get(field, np.empty(0))
+        return array.astype(np.float64, copy=False).reshape(-1)
+
+    rows = arrays.get(Field.PARTIAL_ROWS, np.empty((0, 0), dtype=np.float32))
+    if rows.ndim != 2:
+        raise ProtocolError("partial_rows must be 2-D")
+    return ShardProgress(
+        ranking_id=int(header.ranking_id),
+        next_step=int(arrays[Field.SHARD_NEXT_STEP].reshape(-1)[0]),
+        sum=vector(Field.PARTIAL_SUM),
+        max=vector(Field.PARTIAL_MAX),
+        values=vector(Field.PARTIAL_VALUES),
+        rows=rows.astype(np.float32, copy=False),
+        compute=float(header.compute_seconds),
+    )
 
 
 def spec(name: str) -> SectionSpec:

@@ -49,6 +49,10 @@ _DECODERS: dict[Kind, Any] = {
     Kind.SESSION_OPEN: enc.decode_session_info,
     Kind.SESSION_APPEND: enc.decode_session_info,
     Kind.SESSION_CLOSE: enc.decode_session_info,
+    Kind.SHARD_OPEN: enc.decode_shard_answer,
+    Kind.SHARD_POOL_OPEN: enc.decode_shard_answer,
+    Kind.SHARD_STEP: enc.decode_shard_answer,
+    Kind.SHARD_CLOSE: enc.decode_shard_answer,
 }
 
 
@@ -297,6 +301,7 @@ class Client:
         *,
         session_id: int = 0,
         kappa: float = 0.0,
+        ranking_id: int = 0,
     ) -> Any:
         """Write the header, send, wake the selector and wait for the matching answer."""
         request_id = self._next_request_id()
@@ -308,6 +313,7 @@ class Client:
             kind,
             session_id=session_id,
             kappa=kappa,
+            ranking_id=ranking_id,
         )
         request = uninit.assume_init()
         start = time.perf_counter()
@@ -436,6 +442,7 @@ class Client:
         batch_size: int = 1,
         seed: int = 0,
         n_tasks: int | None = None,
+        precision: str | None = None,
     ) -> Ranking:
         """Rank tasks by how much a demonstration of each would help (DESIGN.md section 3).
 
@@ -477,6 +484,10 @@ class Client:
         n_tasks : int, optional
             Number of tasks T; default ``len(task_counts)`` if given, else 1 + the largest
             task id in ``block_task`` and ``target_tasks``.
+        precision : {"f32", "f64"}, optional
+            Precision of the N*R*d cross products; ``None`` (default) lets the selector choose
+            (f32 for large requests: scores to ~1e-5 relative; f64: to rounding, about twice
+            the time of that phase).
 
         Returns
         -------
@@ -520,6 +531,7 @@ class Client:
             batch_size=batch_size,
             seed=seed,
             n_tasks=enc.default_n_tasks(arrays) if n_tasks is None else n_tasks,
+            precision=precision,
         )
         return self._request(arrays, params, Kind.RANK)
 
@@ -531,6 +543,7 @@ class Client:
         *,
         session_id: int = 0,
         kappa: float = 0.0,
+        ranking_id: int = 0,
     ) -> Any:
         """Lay out checked arrays, copy them into a loan, send and decode the answer."""
         layout = enc.plan_layout({name: array.shape for name, array in arrays.items()}, kind)
@@ -543,7 +556,15 @@ class Client:
             except BaseException:
                 uninit.delete()
                 raise
-            return self._send(uninit, layout, params, kind, session_id=session_id, kappa=kappa)
+            return self._send(
+                uninit,
+                layout,
+                params,
+                kind,
+                session_id=session_id,
+                kappa=kappa,
+                ranking_id=ranking_id,
+            )
 
     def open_session(
         self,
@@ -651,6 +672,7 @@ class Client:
         seed: int = 0,
         temperature: float = 1.0,
         max_proxies: int = 0,
+        precision: str | None = None,
     ) -> Ranking:
         """Rank tasks from a pool of trajectories; the selector computes the importance weights.
 
@@ -691,6 +713,8 @@ class Client:
         max_proxies : int, optional
             Proxy blocks kept per task, the heaviest first (ties: the smaller trajectory id);
             0 (default) keeps all.
+        precision : {"f32", "f64"}, optional
+            As in :meth:`rank`.
 
         Returns
         -------
@@ -730,6 +754,7 @@ class Client:
             n_tasks=n_tasks,
             temperature=temperature,
             max_proxies=max_proxies,
+            precision=precision,
         )
         return self._request(arrays, params, Kind.POOL)
 

@@ -30,7 +30,7 @@ REQUEST_MAGIC: int = int.from_bytes(b"AMFq", "little")
 #: ``b"AMFr"`` read as a little-endian u32: the first field of every response header.
 RESPONSE_MAGIC: int = int.from_bytes(b"AMFr", "little")
 #: Bumped on every incompatible change of the wire format.
-PROTOCOL_VERSION: int = 2
+PROTOCOL_VERSION: int = 3
 #: Capacity of a header's section table.
 MAX_SECTIONS: int = 16
 #: Every section starts at a multiple of this many bytes from the payload start.
@@ -93,6 +93,9 @@ class RequestHeader(ctypes.Structure):
     ``max_proxies`` are read by pool and GP requests, ``kernel`` (a :class:`Kernel` code) and the
     two lengthscales by GP requests only. ``session_id`` names the session of the session kinds
     (0 otherwise); ``kappa`` is an explicit kernel normaliser of ``session_open`` (0: none).
+    ``ranking_id`` names the sharded ranking of ``shard_step`` and ``shard_close`` (0
+    otherwise); ``precision`` (a :class:`Precision` code, 0: the selector chooses) fixes the
+    precision of the cross products of the ranking kinds.
     """
 
     _fields_ = [
@@ -116,6 +119,9 @@ class RequestHeader(ctypes.Structure):
         ("payload_bytes", ctypes.c_uint64),
         ("session_id", ctypes.c_uint64),
         ("kappa", ctypes.c_double),
+        ("ranking_id", ctypes.c_uint64),
+        ("precision", ctypes.c_uint32),
+        ("reserved", ctypes.c_uint32),
         ("sections", SectionEntry * MAX_SECTIONS),
     ]
 
@@ -129,7 +135,8 @@ class ResponseHeader(ctypes.Structure):
     """The iceoryx2 user header of a response (Rust ``amf::ResponseHeader``).
 
     ``session_id`` is the new session's id in the answer to ``session_open``, the request's
-    session for the other session kinds, 0 otherwise.
+    session for the other session kinds, 0 otherwise; ``ranking_id`` likewise for the sharded
+    kinds.
     """
 
     _fields_ = [
@@ -145,6 +152,7 @@ class ResponseHeader(ctypes.Structure):
         ("encode_seconds", ctypes.c_double),
         ("payload_bytes", ctypes.c_uint64),
         ("session_id", ctypes.c_uint64),
+        ("ranking_id", ctypes.c_uint64),
         ("message", ctypes.c_uint8 * MESSAGE_CAPACITY),
         ("sections", SectionEntry * MAX_SECTIONS),
     ]
@@ -213,7 +221,8 @@ class Kind(_WireEnum):
     is the pool request (embeddings of a trajectory pool, importance weights computed by the
     selector) and ``GP`` the GP request (raw states, task features and an explicit kernel).
     ``SESSION_OPEN`` … ``SESSION_CLOSE`` open, grow, rank against and close a stateful session
-    (see :meth:`amf_selector.Client.open_session`).
+    (see :meth:`amf_selector.Client.open_session`). ``SHARD_OPEN`` … ``SHARD_CLOSE`` are the
+    steps of a sharded ranking (see :mod:`amf_selector.distributed`).
     """
 
     RANK = 1
@@ -224,6 +233,10 @@ class Kind(_WireEnum):
     SESSION_APPEND = 6
     SESSION_RANK = 7
     SESSION_CLOSE = 8
+    SHARD_OPEN = 9
+    SHARD_POOL_OPEN = 10
+    SHARD_STEP = 11
+    SHARD_CLOSE = 12
 
 
 class Kernel(_WireEnum):
@@ -234,6 +247,13 @@ class Kernel(_WireEnum):
 
     RBF = 0
     MATERN52 = 1
+
+
+class Precision(_WireEnum):
+    """Precision of the cross products (header ``precision``; 0 lets the selector choose)."""
+
+    F32 = 1
+    F64 = 2
 
 
 class Field(_WireEnum):
@@ -259,6 +279,15 @@ class Field(_WireEnum):
     TASK_FEATURES = 16
     CONDITIONING_STATES = 17
     CONDITIONING_TASKS = 18
+    # Request arrays of the sharded kinds.
+    SHARD_INDEX = 19
+    SHARD_STEP = 20
+    REDUCED_SUM = 21
+    REDUCED_MAX = 22
+    GATHERED_VALUES = 23
+    GATHERED_VALUE_COUNTS = 24
+    GATHERED_ROWS = 25
+    GATHERED_ROW_COUNTS = 26
     # Response arrays.
     RANKING_TASK = 32
     RANKING_SCORE = 33
@@ -277,6 +306,12 @@ class Field(_WireEnum):
     SESSION_KAPPA = 44
     SESSION_ROWS = 45
     SESSION_BYTES = 46
+    # Response arrays of the sharded kinds.
+    SHARD_NEXT_STEP = 50
+    PARTIAL_SUM = 51
+    PARTIAL_MAX = 52
+    PARTIAL_VALUES = 53
+    PARTIAL_ROWS = 54
     # Header fields and parameters, named by errors.
     HEADER = 64
     PAYLOAD = 65
@@ -295,6 +330,8 @@ class Field(_WireEnum):
     TASK_LENGTHSCALE = 78
     SESSION_ID = 79
     KAPPA = 80
+    RANKING_ID = 81
+    PRECISION = 82
 
 
 class ErrorCode(_WireEnum):
@@ -318,6 +355,9 @@ class ErrorCode(_WireEnum):
     INTERNAL = 15
     UNKNOWN_SESSION = 16
     NOT_SESSION_OWNER = 17
+    UNKNOWN_RANKING = 18
+    NOT_RANKING_OWNER = 19
+    OUT_OF_SEQUENCE = 20
 
 
 class Objective(_WireEnum):
@@ -398,6 +438,28 @@ SESSION_RANK_SECTIONS: tuple[SectionSpec, ...] = tuple(
     spec for spec in REQUEST_SECTIONS if spec.field is not Field.CONDITIONING
 )
 
+_SHARD_INDEX = SectionSpec(Field.SHARD_INDEX, DType.U32, ("2",))
+
+#: Arrays of a ``shard_open`` request: those of ``rank`` (targets: this shard's) and
+#: ``shard_index`` = ``[index, count]``.
+SHARD_OPEN_SECTIONS: tuple[SectionSpec, ...] = (*REQUEST_SECTIONS, _SHARD_INDEX)
+
+#: Arrays of a ``shard_pool_open`` request: those of ``pool`` (this shard's trajectories) and
+#: ``shard_index``.
+SHARD_POOL_OPEN_SECTIONS: tuple[SectionSpec, ...] = (*POOL_SECTIONS, _SHARD_INDEX)
+
+#: Arrays of a ``shard_step`` request: the step it answers and the reductions of the previous
+#: answer's partials over every shard.
+SHARD_STEP_SECTIONS: tuple[SectionSpec, ...] = (
+    SectionSpec(Field.SHARD_STEP, DType.U32, ("1",)),
+    SectionSpec(Field.REDUCED_SUM, DType.F64, ("n_sum",)),
+    SectionSpec(Field.REDUCED_MAX, DType.F64, ("n_max",)),
+    SectionSpec(Field.GATHERED_VALUES, DType.F64, ("n_values",)),
+    SectionSpec(Field.GATHERED_VALUE_COUNTS, DType.U32, ("shards",)),
+    SectionSpec(Field.GATHERED_ROWS, DType.F32, ("n_rows", "d")),
+    SectionSpec(Field.GATHERED_ROW_COUNTS, DType.U32, ("shards",)),
+)
+
 #: The arrays of each request kind that carries arrays.
 KIND_SECTIONS: dict[Kind, tuple[SectionSpec, ...]] = {
     Kind.RANK: REQUEST_SECTIONS,
@@ -406,6 +468,9 @@ KIND_SECTIONS: dict[Kind, tuple[SectionSpec, ...]] = {
     Kind.SESSION_OPEN: SESSION_OPEN_SECTIONS,
     Kind.SESSION_APPEND: SESSION_APPEND_SECTIONS,
     Kind.SESSION_RANK: SESSION_RANK_SECTIONS,
+    Kind.SHARD_OPEN: SHARD_OPEN_SECTIONS,
+    Kind.SHARD_POOL_OPEN: SHARD_POOL_OPEN_SECTIONS,
+    Kind.SHARD_STEP: SHARD_STEP_SECTIONS,
 }
 
 #: Response arrays.
@@ -416,6 +481,15 @@ RESPONSE_SECTIONS: tuple[SectionSpec, ...] = (
     SectionSpec(Field.DIAG_MEAN_VARIANCE, DType.F64, ("T",)),
     SectionSpec(Field.DIAG_EFFECTIVE_SAMPLE_SIZE, DType.F64, ("T",)),
     SectionSpec(Field.DIAG_TARGET_COUNT, DType.U32, ("T",)),
+)
+
+#: Response sections of the answers between two steps of a sharded ranking.
+SHARD_PROGRESS_SECTIONS: tuple[SectionSpec, ...] = (
+    SectionSpec(Field.SHARD_NEXT_STEP, DType.U32, ()),
+    SectionSpec(Field.PARTIAL_SUM, DType.F64, ("n_sum",)),
+    SectionSpec(Field.PARTIAL_MAX, DType.F64, ("n_max",)),
+    SectionSpec(Field.PARTIAL_VALUES, DType.F64, ("n_values",)),
+    SectionSpec(Field.PARTIAL_ROWS, DType.F32, ("n_rows", "d")),
 )
 
 #: Response sections that only some answers carry: GP answers the kernel's residual and rank,
@@ -513,6 +587,10 @@ __all__ = [
     "SESSION_APPEND_SECTIONS",
     "SESSION_OPEN_SECTIONS",
     "SESSION_RANK_SECTIONS",
+    "SHARD_OPEN_SECTIONS",
+    "SHARD_POOL_OPEN_SECTIONS",
+    "SHARD_PROGRESS_SECTIONS",
+    "SHARD_STEP_SECTIONS",
     "DType",
     "ErrorCode",
     "Field",
@@ -520,6 +598,7 @@ __all__ = [
     "Kind",
     "Mode",
     "Objective",
+    "Precision",
     "RequestHeader",
     "ResponseHeader",
     "SectionEntry",

@@ -5,7 +5,7 @@
 use std::io::Read;
 use std::path::{Component, Path, PathBuf};
 
-use amf_bridge::limits::{Limits, ParamDefaults, SessionLimits};
+use amf_bridge::limits::{Limits, ParamDefaults, SessionLimits, ShardLimits};
 use amf_bridge::transport::Qos;
 use serde::{Deserialize, Serialize};
 
@@ -22,6 +22,8 @@ pub struct Config {
     pub engine: EngineConfig,
     /// Bounds on the stateful sessions (`session_open` … `session_close`).
     pub sessions: SessionLimits,
+    /// Bounds on the sharded rankings held between their steps (`shard_open` … `shard_close`).
+    pub sharded: ShardLimits,
 }
 
 /// How the service runs.
@@ -211,6 +213,19 @@ impl Config {
                 u32::MAX
             ));
         }
+        let idle = self.sharded.idle_expiry_s;
+        if !(idle.is_finite() && idle > 0.0) {
+            return Err(format!(
+                "sharded.idle_expiry_s must be finite and > 0 seconds, got {idle}"
+            ));
+        }
+        let slots = self.service.qos.max_active_requests_per_client;
+        if self.sharded.max_per_client as usize >= slots {
+            return Err(format!(
+                "sharded.max_per_client is {} but must be below service.qos.max_active_requests_per_client = {slots}: each open sharded ranking holds one of its client's request slots, and the client needs one more for its steps",
+                self.sharded.max_per_client
+            ));
+        }
         if self.engine.threads == 0 {
             return Err("engine.threads must be at least 1".into());
         }
@@ -266,6 +281,8 @@ mod tests {
                 "[engine]\nexact_budget_gflop = -1.0\n",
                 "engine.exact_budget_gflop",
             ),
+            ("[sharded]\nmax_per_client = 4\n", "sharded.max_per_client"),
+            ("[sharded]\nidle_expiry_s = 0.0\n", "sharded.idle_expiry_s"),
         ] {
             let config: Config = toml::from_str(text).unwrap();
             let err = config.check().unwrap_err();

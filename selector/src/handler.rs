@@ -16,7 +16,8 @@ use amf_bridge::wire::{ErrorCode, FieldId, RequestHeader, RequestKind, ResponseH
 
 use crate::engine::{self, EngineError, EngineErrorKind, EngineOptions};
 use crate::session::SessionStore;
-use crate::{gp, pool};
+use crate::shard::ShardStore;
+use crate::{gp, pool, shard};
 
 /// What the handler needs to know about the selector's configuration.
 #[derive(Debug, Clone)]
@@ -28,7 +29,7 @@ pub struct HandlerConfig {
 
 /// An engine error as a wire error, naming the field of the request `kind` that caused it
 /// (the engine sees the generic request that pool and GP requests reduce to).
-fn engine_error(e: EngineError, kind: RequestKind) -> WireError {
+pub(crate) fn engine_error(e: EngineError, kind: RequestKind) -> WireError {
     let code = match e.kind {
         EngineErrorKind::InvalidInput => ErrorCode::BadParameter,
         EngineErrorKind::Numerical => ErrorCode::Numerical,
@@ -82,13 +83,22 @@ pub fn answer_request(
         RequestKind::SessionOpen
         | RequestKind::SessionAppend
         | RequestKind::SessionRank
-        | RequestKind::SessionClose => {
+        | RequestKind::SessionClose
+        | RequestKind::ShardOpen
+        | RequestKind::ShardPoolOpen
+        | RequestKind::ShardStep
+        | RequestKind::ShardClose => {
             amf_bridge::decode::check_envelope(header, limits)?;
+            let what = if kind.is_shard() {
+                "sharded rankings"
+            } else {
+                "sessions"
+            };
             return Err(WireError::new(
                 ErrorCode::Unsupported,
                 FieldId::Kind,
                 format!(
-                    "{} needs the long-lived service (`amf-selector serve`): sessions live in its memory",
+                    "{} needs the long-lived service (`amf-selector serve`): {what} live in its memory",
                     kind.name()
                 ),
             ));
@@ -180,37 +190,64 @@ pub fn answer(
     }
 }
 
-/// The full response to one request of the service, where sessions live: session kinds go to
-/// `sessions` on behalf of `origin` (the requesting client port's id), every other kind to
-/// [`answer`].
+/// What the service keeps between requests: sessions and sharded rankings.
+pub struct ServiceState {
+    pub sessions: SessionStore,
+    pub rankings: ShardStore,
+}
+
+/// A response, and whether the service must keep the request (it opened a sharded ranking).
+pub struct Reply {
+    pub header: ResponseHeader,
+    pub words: Vec<u64>,
+    /// `Some(id)`: the request opened sharded ranking `id`; after sending the answer, hand the
+    /// request to [`ShardStore::attach`] (its shared memory holds the shard's rows).
+    pub keep: Option<u64>,
+}
+
+impl Reply {
+    fn of((header, words): (ResponseHeader, Vec<u64>)) -> Self {
+        Self {
+            header,
+            words,
+            keep: None,
+        }
+    }
+}
+
+/// The full response to one request of the service, where sessions and sharded rankings
+/// live: their kinds go to `state` on behalf of `origin` (the requesting client port's id),
+/// every other kind to [`answer`].
 pub fn answer_in_service(
     header: &RequestHeader,
     payload: &[u8],
     config: &HandlerConfig,
-    sessions: &mut SessionStore,
+    state: &mut ServiceState,
     origin: u128,
-) -> (ResponseHeader, Vec<u64>) {
-    if !request_kind(header).is_some_and(RequestKind::is_session) {
-        return answer(header, payload, config);
+) -> Reply {
+    let kind = request_kind(header);
+    if kind.is_some_and(RequestKind::is_shard) {
+        return guarded(header, "sharded ranking", || {
+            shard::answer(header, payload, config, &mut state.rankings, origin)
+        });
     }
+    if !kind.is_some_and(RequestKind::is_session) {
+        return Reply::of(answer(header, payload, config));
+    }
+    let sessions = &mut state.sessions;
     let outcome = catch_unwind(AssertUnwindSafe(|| {
         crate::fault_injection::before_request(header);
         answer_session(header, payload, config, sessions, origin)
     }))
     .unwrap_or_else(|panic| {
-        let what = panic
-            .downcast_ref::<&str>()
-            .map(|s| s.to_string())
-            .or_else(|| panic.downcast_ref::<String>().cloned())
-            .unwrap_or_else(|| "unknown panic".into());
-        tracing::error!(request_id = header.request_id, panic = %what, "session handler panicked; answering with an internal error");
+        tracing::error!(request_id = header.request_id, panic = %panic_text(&panic), "session handler panicked; answering with an internal error");
         Err(WireError::new(
             ErrorCode::Internal,
             FieldId::Payload,
-            format!("internal error in a session request (the selector keeps serving; the session is unchanged): {what}"),
+            format!("internal error in a session request (the selector keeps serving; the session is unchanged): {}", panic_text(&panic)),
         ))
     });
-    match outcome {
+    Reply::of(match outcome {
         Ok((mut response, words)) => {
             if response.session_id == 0 {
                 response.session_id = header.session_id;
@@ -223,7 +260,40 @@ pub fn answer_in_service(
             response.session_id = header.session_id;
             (response, vec![0])
         }
-    }
+    })
+}
+
+fn panic_text(panic: &Box<dyn std::any::Any + Send>) -> String {
+    panic
+        .downcast_ref::<&str>()
+        .map(|s| s.to_string())
+        .or_else(|| panic.downcast_ref::<String>().cloned())
+        .unwrap_or_else(|| "unknown panic".into())
+}
+
+/// `run` with a panic inside (and the fault-injection hook before it) turned into an
+/// `internal` error naming `what`.
+fn guarded(header: &RequestHeader, what: &str, run: impl FnOnce() -> Reply) -> Reply {
+    catch_unwind(AssertUnwindSafe(|| {
+        crate::fault_injection::before_request(header);
+        run()
+    }))
+    .unwrap_or_else(|panic| {
+        let text = panic_text(&panic);
+        tracing::error!(request_id = header.request_id, panic = %text, "{what} handler panicked; answering with an internal error");
+        let error = WireError::new(
+            ErrorCode::Internal,
+            FieldId::Payload,
+            format!("internal error in a {what} request (the selector keeps serving): {text}"),
+        );
+        let mut response = error_response(header.request_id, &error);
+        response.ranking_id = header.ranking_id;
+        Reply {
+            header: response,
+            words: vec![0],
+            keep: None,
+        }
+    })
 }
 
 fn answer_session(
@@ -248,7 +318,7 @@ fn answer_session(
             sessions.open(origin, &view, &config.engine)?
         }
         Some(RequestKind::SessionAppend) => {
-            let dim = sessions.lookup(id, origin)?.posterior.dim();
+            let dim = sessions.lookup(id, origin)?.dim();
             let rows = decode_session_append(header, payload, limits, dim)?;
             sessions.append(id, origin, rows, &config.engine)?
         }
@@ -257,7 +327,7 @@ fn answer_session(
             sessions.close(id, origin)?
         }
         Some(RequestKind::SessionRank) => {
-            let session = &sessions.lookup(id, origin)?.posterior;
+            let session = &*sessions.lookup(id, origin)?;
             for (field, sent, fixed) in [
                 (FieldId::NoiseVar, header.noise_var, session.noise_var()),
                 (FieldId::PriorVar, header.prior_var, session.prior_var()),

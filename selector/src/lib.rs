@@ -13,5 +13,7 @@ pub mod handler;
 pub mod npz;
 pub mod offline;
 pub mod pool;
+pub mod registry;
 pub mod serve;
 pub mod session;
+pub mod shard;

@@ -64,11 +64,7 @@ pub fn importance_weights(
     let mut log_w = vec![0.0f64; m];
     for c in 0..n_tasks {
         for (i, lw) in log_w.iter_mut().enumerate() {
-            let row = pool.traj_loglik.row(i);
-            let own = f64::from(row[pool.traj_task[i] as usize]);
-            // Finite τ and f32 log-likelihoods: the product is finite or ±inf; clamping keeps
-            // the max subtraction below free of inf − inf.
-            *lw = (temperature * (f64::from(row[c]) - own)).clamp(-f64::MAX, f64::MAX);
+            *lw = log_weight(pool, i, c, temperature);
         }
         let max = log_w.iter().copied().fold(f64::NEG_INFINITY, f64::max);
         let w = &mut weights[c * m..(c + 1) * m];
@@ -91,6 +87,15 @@ pub fn importance_weights(
         weights,
         effective_sample_size: ess,
     }
+}
+
+/// log w_i(c) = τ·(traj_loglik[i, c] − traj_loglik[i, traj_task[i]]), before normalisation.
+pub fn log_weight(pool: &TrajectoryPool<'_>, i: usize, c: usize, temperature: f64) -> f64 {
+    let row = pool.traj_loglik.row(i);
+    let own = f64::from(row[pool.traj_task[i] as usize]);
+    // Finite τ and f32 log-likelihoods: the product is finite or ±inf; clamping keeps the max
+    // subtraction of the normalisation free of inf − inf.
+    (temperature * (f64::from(row[c]) - own)).clamp(-f64::MAX, f64::MAX)
 }
 
 /// The contiguous pool-state range of each trajectory (validation made `pool_traj`

@@ -17,8 +17,9 @@ use iceoryx2::prelude::*;
 use iceoryx2::waitset::WaitSetRunResult;
 
 use crate::config::Config;
-use crate::handler::{answer_in_service, HandlerConfig};
+use crate::handler::{answer_in_service, HandlerConfig, ServiceState};
 use crate::session::SessionStore;
+use crate::shard::{HeldRequest, ShardStore};
 
 /// Why the service could not start or stopped with an error.
 #[derive(Debug, thiserror::Error)]
@@ -131,7 +132,10 @@ pub fn serve(config: &Config) -> Result<(), ServeError> {
     let _ = std::io::stdout().flush();
 
     let mut answered: u64 = 0;
-    let mut sessions = SessionStore::new(config.sessions);
+    let mut state = ServiceState {
+        sessions: SessionStore::new(config.sessions),
+        rankings: ShardStore::new(config.sharded),
+    };
     let on_event = |id: WaitSetAttachmentId<Ipc>| {
         if terminate.load(Ordering::Relaxed) {
             return CallbackProgression::Stop;
@@ -139,14 +143,14 @@ pub fn serve(config: &Config) -> Result<(), ServeError> {
         if id.has_event_from(&requests) {
             // Drain the listener or the WaitSet fires again at once.
             let _ = ports.request_ready.try_wait(|_| {});
-            answered += serve_pending(&ports, &handler, &service.shm_dir, &mut sessions);
+            answered += serve_pending(&ports, &handler, &service.shm_dir, &mut state);
         } else if id.has_event_from(&cleanup_tick) {
             log_cleanup(node.try_cleanup_dead_nodes());
             // A notification lost to a crashed client must not strand a request.
-            answered += serve_pending(&ports, &handler, &service.shm_dir, &mut sessions);
+            answered += serve_pending(&ports, &handler, &service.shm_dir, &mut state);
             // After the clean-up a killed client's port is gone from the service: its
-            // sessions go with it, within one interval of its death.
-            sweep_sessions(&ports, &mut sessions);
+            // sessions and sharded rankings go with it, within one interval of its death.
+            sweep_owners(&ports, &mut state);
         }
         CallbackProgression::Continue
     };
@@ -234,9 +238,10 @@ fn log_cleanup(state: CleanupState) {
     }
 }
 
-/// Ends the sessions whose owner's client port is no longer connected, and the expired ones.
-fn sweep_sessions(ports: &SelectorPorts, sessions: &mut SessionStore) {
-    if sessions.is_empty() {
+/// Ends the sessions and sharded rankings whose owner's client port is no longer connected,
+/// and the expired ones.
+fn sweep_owners(ports: &SelectorPorts, state: &mut ServiceState) {
+    if state.sessions.is_empty() && state.rankings.is_empty() {
         return;
     }
     let mut live = std::collections::HashSet::new();
@@ -244,13 +249,31 @@ fn sweep_sessions(ports: &SelectorPorts, sessions: &mut SessionStore) {
         live.insert(client.client_id.value());
         CallbackProgression::Continue
     });
-    let dropped = sessions.sweep(Some(&live));
-    if dropped > 0 {
+    let sessions = state.sessions.sweep(Some(&live));
+    let rankings = state.rankings.sweep(Some(&live));
+    if sessions + rankings > 0 {
         tracing::info!(
-            dropped,
-            open = sessions.len(),
-            "ended sessions of departed clients or idle ones"
+            sessions,
+            rankings,
+            open_sessions = state.sessions.len(),
+            open_rankings = state.rankings.len(),
+            "ended sessions and sharded rankings of departed clients or idle ones"
         );
+    }
+}
+
+/// The request that opened a sharded ranking, held by the ranking: its shared memory (the
+/// shard's rows) stays mapped, and goes back to the client when the ranking ends.
+struct HeldActive(
+    iceoryx2::active_request::ActiveRequest<Ipc, [u64], RequestHeader, [u64], ResponseHeader>,
+);
+
+impl HeldRequest for HeldActive {
+    fn header(&self) -> &RequestHeader {
+        self.0.user_header()
+    }
+    fn payload(&self) -> &[u8] {
+        bytemuck::cast_slice(self.0.payload())
     }
 }
 
@@ -259,7 +282,7 @@ fn serve_pending(
     ports: &SelectorPorts,
     handler: &HandlerConfig,
     shm_dir: &Path,
-    sessions: &mut SessionStore,
+    state: &mut ServiceState,
 ) -> u64 {
     let mut answered = 0;
     loop {
@@ -274,11 +297,16 @@ fn serve_pending(
         let header = *active.user_header();
         let payload: &[u8] = bytemuck::cast_slice(active.payload());
         let origin = active.origin().value();
-        let (response_header, words) =
-            answer_in_service(&header, payload, handler, sessions, origin);
-        let Some((response_header, words)) = fit_in_shm(shm_dir, &header, response_header, words)
+        let reply = answer_in_service(&header, payload, handler, state, origin);
+        let Some((response_header, words)) =
+            fit_in_shm(shm_dir, &header, reply.header, reply.words)
         else {
             // Dropping the request without an answer tells its client at once.
+            if let Some(id) = reply.keep {
+                state
+                    .rankings
+                    .abandon(id, "its answer did not fit in shared memory");
+            }
             continue;
         };
         let sent = active
@@ -289,11 +317,21 @@ fn serve_pending(
                 *response.user_header_mut() = response_header;
                 response.send().map_err(|e| format!("send: {e:?}"))
             });
-        match sent {
-            Ok(()) => answered += 1,
+        match (sent, reply.keep) {
+            (Ok(()), keep) => {
+                answered += 1;
+                if let Some(id) = keep {
+                    state
+                        .rankings
+                        .attach(id, origin, Box::new(HeldActive(active)));
+                }
+            }
             // The client may have died while we computed; nothing else to do.
-            Err(e) => {
-                tracing::warn!(request_id = header.request_id, error = %e, "could not send the response")
+            (Err(e), keep) => {
+                tracing::warn!(request_id = header.request_id, error = %e, "could not send the response");
+                if let Some(id) = keep {
+                    state.rankings.abandon(id, "its answer could not be sent");
+                }
             }
         }
     }

@@ -1,19 +1,13 @@
-//! The selector's stateful sessions: who owns each, what it holds, when it ends.
+//! The selector's stateful sessions: what each holds, its limits, and how it is opened, grown
+//! and closed.
 //!
-//! A session is opened by one iceoryx2 client port (its owner, the request's origin) and only
-//! that port may append to, rank against or close it; any other gets `not_session_owner`. It
-//! ends when its owner closes it, after `sessions.idle_expiry_s` without use, or when its owner's
-//! port is gone from the service (the client closed it, exited, or was killed: the selector's
-//! periodic dead-node clean-up removes a killed client's port, and the same tick drops its
-//! sessions). Sessions live in the selector's memory only: a restarted selector has none.
-//!
-//! Ids are `epoch << 32 | counter`, the epoch drawn at start-up, so an id from an earlier run
-//! of the selector is told apart from one this run closed: the error says the selector may
-//! have restarted. The ids of recently ended sessions are remembered (up to
-//! [`TOMBSTONES`]) so the error can also say why one ended.
+//! A session is opened by one iceoryx2 client port (its owner) and only that port may append
+//! to, rank against or close it; any other gets `not_session_owner`. Ownership, idle expiry
+//! (`sessions.idle_expiry_s`), the end with the owner's port and the ids (which tell a
+//! restarted selector's from a closed session's) are the [`crate::registry`]'s. Sessions live
+//! in the selector's memory only: a restarted selector has none.
 
-use std::collections::{HashMap, HashSet, VecDeque};
-use std::time::{Duration, Instant};
+use std::collections::HashSet;
 
 use amf_bridge::decode::{KappaSource, SessionOpenView};
 use amf_bridge::error::WireError;
@@ -23,36 +17,21 @@ use amf_bridge::view::MatrixView;
 use amf_bridge::wire::{ErrorCode, FieldId};
 
 use crate::engine::{self, EngineError, EngineOptions, SessionPosterior};
+use crate::registry::{fresh_epoch, Ended, Names, Registry};
 
-/// Ended sessions whose end is remembered for the error message.
-pub const TOMBSTONES: usize = 4096;
-
-/// Why a session ended.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub enum Ended {
-    Closed,
-    /// Unused for this many seconds.
-    Expired(f64),
-    /// Its owner's client port went away (closed, exited or killed).
-    OwnerGone,
-}
-
-/// One open session.
-pub struct Session {
-    /// `UniqueClientId::value()` of the client port that opened it.
-    pub owner: u128,
-    pub posterior: SessionPosterior,
-    last_used: Instant,
-}
+const NAMES: Names = Names {
+    what: "session",
+    how_to_open: "open a session first (session_open answers with its id)",
+    unknown: ErrorCode::UnknownSession,
+    not_owner: ErrorCode::NotSessionOwner,
+    id_field: FieldId::SessionId,
+    expiry_key: "sessions.idle_expiry_s",
+};
 
 /// Every open session of a selector, with the limits they are held to.
 pub struct SessionStore {
     limits: SessionLimits,
-    epoch: u32,
-    counter: u32,
-    sessions: HashMap<u64, Session>,
-    ended: HashMap<u64, Ended>,
-    ended_order: VecDeque<u64>,
+    sessions: Registry<SessionPosterior>,
 }
 
 fn limit(field: FieldId, message: String) -> WireError {
@@ -73,27 +52,16 @@ pub fn engine_error(e: EngineError) -> WireError {
 }
 
 impl SessionStore {
-    /// An empty store; the epoch comes from the clock and the process id, so that two runs of
-    /// the selector practically never share one.
+    /// An empty store with a fresh epoch.
     pub fn new(limits: SessionLimits) -> Self {
-        let nanos = std::time::SystemTime::now()
-            .duration_since(std::time::UNIX_EPOCH)
-            .map_or(0, |d| d.as_nanos() as u64);
-        let mixed =
-            (nanos ^ (u64::from(std::process::id()) << 17)).wrapping_mul(0x9E37_79B9_7F4A_7C15);
-        let epoch = ((mixed >> 32) as u32).max(1);
-        Self::with_epoch(limits, epoch)
+        Self::with_epoch(limits, fresh_epoch())
     }
 
     /// An empty store whose ids start with `epoch` (tests).
     pub fn with_epoch(limits: SessionLimits, epoch: u32) -> Self {
         Self {
             limits,
-            epoch,
-            counter: 0,
-            sessions: HashMap::new(),
-            ended: HashMap::new(),
-            ended_order: VecDeque::new(),
+            sessions: Registry::new(NAMES, limits.idle_expiry_s, epoch),
         }
     }
 
@@ -107,7 +75,7 @@ impl SessionStore {
 
     /// Bytes all open sessions' posteriors hold.
     pub fn bytes(&self) -> u64 {
-        self.sessions.values().map(|s| s.posterior.bytes()).sum()
+        self.sessions.values().map(SessionPosterior::bytes).sum()
     }
 
     fn info(id: u64, s: &SessionPosterior) -> SessionInfo {
@@ -175,24 +143,9 @@ impl SessionStore {
         let mut posterior = SessionPosterior::new(rows.cols, view.noise_var, view.prior_var, kappa)
             .map_err(engine_error)?;
         posterior.append(rows, opts).map_err(engine_error)?;
-        // Ids never repeat within a run: the counter has 2^32 values and wrapping past them
-        // skips ids still open.
-        let id = loop {
-            self.counter = self.counter.wrapping_add(1).max(1);
-            let id = (u64::from(self.epoch) << 32) | u64::from(self.counter);
-            if !self.sessions.contains_key(&id) {
-                break id;
-            }
-        };
-        let info = Self::info(id, &posterior);
-        self.sessions.insert(
-            id,
-            Session {
-                owner,
-                posterior,
-                last_used: Instant::now(),
-            },
-        );
+        let mut info = Self::info(0, &posterior);
+        info.session_id = self.sessions.insert(owner, posterior);
+        let id = info.session_id;
         tracing::info!(
             session_id = format!("{id:#x}"),
             owner = format!("{owner:#x}"),
@@ -203,69 +156,9 @@ impl SessionStore {
         Ok(info)
     }
 
-    fn remember(&mut self, id: u64, why: Ended) {
-        if self.ended_order.len() >= TOMBSTONES {
-            if let Some(old) = self.ended_order.pop_front() {
-                self.ended.remove(&old);
-            }
-        }
-        self.ended.insert(id, why);
-        self.ended_order.push_back(id);
-    }
-
-    fn end(&mut self, id: u64, why: Ended) {
-        if self.sessions.remove(&id).is_some() {
-            tracing::info!(session_id = format!("{id:#x}"), reason = ?why, "session ended");
-            self.remember(id, why);
-        }
-    }
-
-    fn unknown(&self, id: u64) -> WireError {
-        let message = if id == 0 {
-            "session_id is 0: open a session first (session_open answers with its id)".to_string()
-        } else if let Some(why) = self.ended.get(&id) {
-            match why {
-                Ended::Closed => format!("unknown session {id:#x}: it was closed"),
-                Ended::Expired(s) => format!(
-                    "unknown session {id:#x}: session expired after {s:.0} s unused (sessions.idle_expiry_s) and was freed; open a new one"
-                ),
-                Ended::OwnerGone => format!(
-                    "unknown session {id:#x}: its owner's client went away and the session was dropped with it"
-                ),
-            }
-        } else if (id >> 32) as u32 != self.epoch {
-            format!(
-                "unknown session {id:#x}: this selector run never opened it; the selector may have restarted (sessions do not survive a restart): open a new session"
-            )
-        } else {
-            format!("unknown session {id:#x}: it was closed or expired")
-        };
-        WireError::new(ErrorCode::UnknownSession, FieldId::SessionId, message)
-    }
-
-    /// The session `id` for a request of `owner`: unknown, expired (which frees it) and
-    /// foreign sessions are errors. Marks it used.
-    pub fn lookup(&mut self, id: u64, owner: u128) -> Result<&mut Session, WireError> {
-        let idle = Duration::from_secs_f64(self.limits.idle_expiry_s.max(0.0));
-        let Some(session) = self.sessions.get(&id) else {
-            return Err(self.unknown(id));
-        };
-        if session.owner != owner {
-            return Err(WireError::new(
-                ErrorCode::NotSessionOwner,
-                FieldId::SessionId,
-                format!(
-                    "session {id:#x} belongs to another client: only the client port that opened a session may use or close it"
-                ),
-            ));
-        }
-        if session.last_used.elapsed() > idle {
-            self.end(id, Ended::Expired(self.limits.idle_expiry_s));
-            return Err(self.unknown(id));
-        }
-        let session = self.sessions.get_mut(&id).expect("checked above");
-        session.last_used = Instant::now();
-        Ok(session)
+    /// The session `id` for a request of `owner` (see [`Registry::lookup`]); marks it used.
+    pub fn lookup(&mut self, id: u64, owner: u128) -> Result<&mut SessionPosterior, WireError> {
+        Ok(&mut self.sessions.lookup(id, owner)?.value)
     }
 
     /// Appends rows to session `id` of `owner`, within the row and memory limits.
@@ -277,39 +170,26 @@ impl SessionStore {
         opts: &EngineOptions,
     ) -> Result<SessionInfo, WireError> {
         let (total, now_bytes, dim) = {
-            let s = &self.lookup(id, owner)?.posterior;
+            let s = self.lookup(id, owner)?;
             (s.rows() + rows.rows, s.bytes(), s.dim())
         };
         self.check_rows(total as u64)?;
         self.check_bytes(SessionPosterior::bytes_with(dim, total).saturating_sub(now_bytes))?;
-        let session = self.sessions.get_mut(&id).expect("looked up above");
-        session.posterior.append(rows, opts).map_err(engine_error)?;
-        Ok(Self::info(id, &session.posterior))
+        let session = self.lookup(id, owner)?;
+        session.append(rows, opts).map_err(engine_error)?;
+        Ok(Self::info(id, session))
     }
 
     /// Closes session `id` of `owner`; returns what it held.
     pub fn close(&mut self, id: u64, owner: u128) -> Result<SessionInfo, WireError> {
-        let info = Self::info(id, &self.lookup(id, owner)?.posterior);
-        self.end(id, Ended::Closed);
+        let info = Self::info(id, self.lookup(id, owner)?);
+        self.sessions.end(id, Ended::Closed);
         Ok(info)
     }
 
     /// Drops sessions unused for longer than `sessions.idle_expiry_s`, and, with `live_owners`,
     /// those whose owner is not among them. Returns how many were dropped.
     pub fn sweep(&mut self, live_owners: Option<&HashSet<u128>>) -> usize {
-        let idle = Duration::from_secs_f64(self.limits.idle_expiry_s.max(0.0));
-        let mut gone = Vec::new();
-        for (&id, s) in &self.sessions {
-            if live_owners.is_some_and(|live| !live.contains(&s.owner)) {
-                gone.push((id, Ended::OwnerGone));
-            } else if s.last_used.elapsed() > idle {
-                gone.push((id, Ended::Expired(self.limits.idle_expiry_s)));
-            }
-        }
-        let n = gone.len();
-        for (id, why) in gone {
-            self.end(id, why);
-        }
-        n
+        self.sessions.sweep(live_owners)
     }
 }

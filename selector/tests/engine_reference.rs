@@ -19,8 +19,8 @@
 use amf_bridge::outcome::{ComputeMode, RankOutcome};
 use amf_bridge::view::{MatrixView, Objective, RankParams, RankRequestView};
 use amf_selector::engine::{
-    rank, rank_in_session_profiled, rank_profiled, EngineErrorKind, EngineOptions, Precision,
-    SessionPosterior, Space, Tuning,
+    rank, rank_in_session_profiled, rank_profiled, Advance, EngineErrorKind, EngineOptions,
+    Precision, SessionPosterior, ShardEngine, Space, TargetTotals, Tuning,
 };
 
 // ---------------------------------------------------------------------------------------------
@@ -168,6 +168,7 @@ fn random_request(
         batch_size: batch,
         seed: rng.next(),
         n_tasks: n_tasks as u32,
+        precision: None,
     };
     let mut req = Req::empty(d, params);
     let n_targets = 5 + rng.below(36);
@@ -821,6 +822,122 @@ fn sessions_match_dense_reference() {
     }
     assert_eq!(spaces.len(), 2, "both spaces: {spaces:?}");
     report_worst("sessions");
+}
+
+/// `req` ranked as shards: its targets cut at `cuts` (each shard a copy of the request with
+/// its rows, weights and tasks), every shard's partials summed here in shard order as a job's
+/// collectives would, each shard stepped with the sums until the ranking. Every shard must
+/// answer the same; that answer is returned.
+fn run_sharded(req: &Req, cuts: &[usize]) -> RankOutcome {
+    let d = req.d;
+    let n = req.n_targets();
+    let mut bounds = vec![0];
+    bounds.extend(cuts.iter().map(|&c| c.min(n)));
+    bounds.push(n);
+    let shards: Vec<Req> = bounds
+        .windows(2)
+        .map(|w| {
+            let rows = w[0]..w[1].max(w[0]);
+            let mut s = req.clone();
+            s.targets = req.targets[rows.start * d..rows.end * d].to_vec();
+            s.target_weights = req
+                .target_weights
+                .as_ref()
+                .map(|v| v[rows.clone()].to_vec());
+            s.target_tasks = req.target_tasks.as_ref().map(|v| v[rows.clone()].to_vec());
+            s
+        })
+        .collect();
+    let opts = EngineOptions::default();
+    let sum = |parts: &[Vec<f64>]| -> Vec<f64> {
+        let mut total = vec![0.0; parts[0].len()];
+        for p in parts {
+            assert_eq!(p.len(), total.len(), "every shard sends as many partials");
+            total.iter_mut().zip(p).for_each(|(a, x)| *a += x);
+        }
+        total
+    };
+    let totals: Vec<Vec<f64>> = shards
+        .iter()
+        .map(|s| TargetTotals::of_shard(&s.view()).to_vec())
+        .collect();
+    let totals = TargetTotals::from_reduced(&sum(&totals)).unwrap();
+    let (mut engines, mut partials): (Vec<ShardEngine>, Vec<Vec<f64>>) = shards
+        .iter()
+        .enumerate()
+        .map(|(i, s)| ShardEngine::prepare(&s.view(), &opts, &totals, i == 0).unwrap())
+        .unzip();
+    loop {
+        let reduced = sum(&partials);
+        let mut next = Vec::new();
+        let mut done = Vec::new();
+        for (engine, s) in engines.iter_mut().zip(&shards) {
+            match engine.advance(&s.view(), &opts, &reduced).unwrap() {
+                Advance::Next(p) => next.push(p),
+                Advance::Done(out) => done.push(out),
+            }
+        }
+        if !done.is_empty() {
+            assert_eq!(
+                done.len(),
+                shards.len(),
+                "every shard finishes at the same step"
+            );
+            for other in &done[1..] {
+                assert_eq!(other.picks, done[0].picks);
+                assert_eq!(other.ranking, done[0].ranking);
+            }
+            return done.swap_remove(0);
+        }
+        partials = next;
+    }
+}
+
+/// Sharded rankings (the targets cut into three shards, one of them empty, and into shards of
+/// one row) of the random and the adversarial requests: the partial sums reduced over the
+/// shards give the reference's scores, ranking, picks and diagnostics on the union.
+#[test]
+fn sharded_requests_match_dense_reference() {
+    let mut rng = SplitMix(20_261_216);
+    let mut cases = 0;
+    for d in [1usize, 3, 17] {
+        for objective in Objective::ALL {
+            let n_d = [0, 2, d + 3][cases % 3];
+            let req = random_request(
+                &mut rng,
+                d,
+                n_d,
+                objective,
+                cases % 2 == 0,
+                [1, 3][cases % 2],
+            );
+            let n = req.n_targets();
+            for cuts in [vec![n / 3, n / 3, 2 * n / 3], (1..n).collect::<Vec<_>>()] {
+                let label = format!(
+                    "sharded case {cases}: d={d} n_D={n_d} {} cuts {cuts:?}",
+                    objective.name()
+                );
+                check_outcome(
+                    &req,
+                    &label,
+                    &Path::default_path(),
+                    run_sharded(&req, &cuts),
+                );
+            }
+            cases += 1;
+        }
+    }
+    for (label, req) in adversarial_cases() {
+        let n = req.n_targets();
+        let out = run_sharded(&req, &[0, n / 2]);
+        check_outcome(
+            &req,
+            &format!("sharded {label}"),
+            &Path::default_path(),
+            out,
+        );
+    }
+    report_worst("sharded requests");
 }
 
 /// A base request for the adversarial cases: 3 tasks with 2 blocks each in d = 6.

@@ -80,6 +80,7 @@ def test_no_unmirrored_struct(layout):
         ("kinds", wire.Kind),
         ("modes", wire.Mode),
         ("kernels", wire.Kernel),
+        ("precisions", wire.Precision),
     ],
 )
 def test_code_table_matches_rust(layout, key, enum):
@@ -112,6 +113,7 @@ def test_constants_match_rust(layout):
         "kinds",
         "modes",
         "kernels",
+        "precisions",
         "services",
     }
     assert set(layout) == known, f"unmirrored layout keys: {set(layout) - known}"

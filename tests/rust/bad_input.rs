@@ -17,6 +17,7 @@ use std::time::Duration;
 use amf_bridge::client::{Client, RawResponse};
 use amf_bridge::request::{OwnedMatrix, RankRequest};
 use amf_bridge::response::{decode_answer, message_of};
+use amf_bridge::shard::{encode_shard_close, encode_shard_step, Reductions, ShardIndex};
 use amf_bridge::view::Objective;
 use amf_bridge::wire::{
     DType, ErrorCode, FieldId, RequestHeader, RequestKind, SectionEntry, PROTOCOL_VERSION,
@@ -100,6 +101,16 @@ fn with_request(mutate: impl Fn(&mut RankRequest)) -> Encoded {
     let mut r = base();
     mutate(&mut r);
     encode(&r)
+}
+
+/// The base request opened as shard `index` of `count` (its targets that shard's rows).
+fn shard_open(index: u32, count: u32) -> Encoded {
+    base().encode_shard_open(0, ShardIndex { index, count })
+}
+
+/// A step 1 of ranking `id` with `reductions`.
+fn shard_step(id: u64, reductions: Reductions) -> Encoded {
+    encode_shard_step(0, id, 1, &reductions)
 }
 
 fn nan_in(field: FieldId, value: f32) -> Encoded {
@@ -755,6 +766,223 @@ fn cases() -> Vec<Case> {
                 e.0.n_tasks = 3;
                 e
             },
+        ),
+        case(
+            "unknown precision",
+            BadParameter,
+            F::Precision,
+            &["precision code 7"],
+            || with_header(|h| h.precision = 7),
+        ),
+        // --- the sharded kinds ---
+        case(
+            "shard_open without shard_index",
+            MissingField,
+            F::ShardIndex,
+            &["[index, count]"],
+            || {
+                let mut e = shard_open(0, 2);
+                drop_section(&mut e.0, F::ShardIndex);
+                e
+            },
+        ),
+        case(
+            "shard_index past its count",
+            OutOfRange,
+            F::ShardIndex,
+            &["2 of 2 shards"],
+            || shard_open(2, 2),
+        ),
+        case(
+            "shard_index of no shards",
+            BadParameter,
+            F::ShardIndex,
+            &["0 shards"],
+            || shard_open(0, 0),
+        ),
+        case(
+            "shard_index of one number",
+            BadShape,
+            F::ShardIndex,
+            &["length 2"],
+            || {
+                let mut e = shard_open(0, 2);
+                let s = section(&mut e.0, F::ShardIndex);
+                s.shape[0] = 1;
+                s.nbytes = 4;
+                e
+            },
+        ),
+        case(
+            "shard_open with NaN in its targets",
+            NonFinite,
+            F::Targets,
+            &["NaN"],
+            || {
+                let mut e = shard_open(1, 3);
+                poke_f32(&mut e, F::Targets, 2, f32::NAN);
+                e
+            },
+        ),
+        case(
+            "shard_pool_open with a trajectory of no states",
+            BadShape,
+            F::PoolTraj,
+            &["trajectory 1 has no pool states"],
+            || {
+                let mut p = pool_request();
+                p.trajectories.pool_traj = vec![0, 0, 2, 2, 2];
+                p.encode_shard_open(0, ShardIndex { index: 0, count: 2 })
+            },
+        ),
+        case(
+            "shard_step of ranking 0",
+            UnknownRanking,
+            F::RankingId,
+            &["ranking_id is 0", "shard_open"],
+            || {
+                shard_step(
+                    0,
+                    Reductions {
+                        sum: vec![1.0],
+                        ..Reductions::default()
+                    },
+                )
+            },
+        ),
+        case(
+            "shard_step of a ranking of another selector run",
+            UnknownRanking,
+            F::RankingId,
+            &["may have restarted"],
+            || {
+                shard_step(
+                    0xABCD << 32 | 3,
+                    Reductions {
+                        sum: vec![1.0],
+                        ..Reductions::default()
+                    },
+                )
+            },
+        ),
+        case(
+            "shard_step without shard_step",
+            MissingField,
+            F::ShardStep,
+            &["which step"],
+            || {
+                let mut e = shard_step(
+                    1 << 32 | 1,
+                    Reductions {
+                        sum: vec![1.0],
+                        ..Reductions::default()
+                    },
+                );
+                drop_section(&mut e.0, F::ShardStep);
+                e
+            },
+        ),
+        case(
+            "shard_step with NaN in reduced_sum",
+            NonFinite,
+            F::ReducedSum,
+            &["NaN"],
+            || {
+                shard_step(
+                    1 << 32 | 1,
+                    Reductions {
+                        sum: vec![1.0, f64::NAN],
+                        ..Reductions::default()
+                    },
+                )
+            },
+        ),
+        case(
+            "shard_step with -Inf in reduced_max",
+            NonFinite,
+            F::ReducedMax,
+            &["-inf"],
+            || {
+                shard_step(
+                    1 << 32 | 1,
+                    Reductions {
+                        max: vec![f64::NEG_INFINITY],
+                        ..Reductions::default()
+                    },
+                )
+            },
+        ),
+        case(
+            "shard_step with gathered values but no counts",
+            MissingField,
+            F::GatheredValueCounts,
+            &["gathered_values"],
+            || {
+                let mut e = shard_step(
+                    1 << 32 | 1,
+                    Reductions {
+                        values: Some((vec![1.0, 2.0], vec![1, 1])),
+                        ..Reductions::default()
+                    },
+                );
+                drop_section(&mut e.0, F::GatheredValueCounts);
+                e
+            },
+        ),
+        case(
+            "shard_step whose value counts do not add up",
+            BadShape,
+            F::GatheredValueCounts,
+            &["adds up to 3", "has 2"],
+            || {
+                shard_step(
+                    1 << 32 | 1,
+                    Reductions {
+                        values: Some((vec![1.0, 2.0], vec![1, 2])),
+                        ..Reductions::default()
+                    },
+                )
+            },
+        ),
+        case(
+            "shard_step whose row counts do not add up",
+            BadShape,
+            F::GatheredRowCounts,
+            &["adds up to 1", "has 2"],
+            || {
+                shard_step(
+                    1 << 32 | 1,
+                    Reductions {
+                        rows: Some((vec![0.5; 8], vec![1, 0])),
+                        row_width: 4,
+                        ..Reductions::default()
+                    },
+                )
+            },
+        ),
+        case(
+            "shard_close with a section",
+            BadSection,
+            F::ShardStep,
+            &["not a field of a shard_close request"],
+            || {
+                let mut e = shard_step(
+                    1 << 32 | 1,
+                    Reductions {
+                        sum: vec![1.0],
+                        ..Reductions::default()
+                    },
+                );
+                e.0.kind = RequestKind::ShardClose.code();
+                e
+            },
+        ),
+        case(
+            "shard_close of an unknown ranking",
+            UnknownRanking,
+            F::RankingId,
+            &["unknown sharded ranking"],
+            || encode_shard_close(0, 1 << 32 | 9),
         ),
     ];
     // NaN, +Inf and -Inf in every float array of a rank request.

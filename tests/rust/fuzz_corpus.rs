@@ -20,6 +20,10 @@ use amf_bridge::request::{
     encode_session_append, encode_session_close, SessionKappa, SessionOpenRequest,
 };
 use amf_bridge::response::{encode_answer, error_response};
+use amf_bridge::shard::{
+    encode_shard_close, encode_shard_progress, encode_shard_step, Reductions, ShardIndex,
+    ShardProgress,
+};
 use amf_bridge::view::Objective;
 use amf_bridge::wire::{
     ErrorCode, FieldId, RequestHeader, RequestKind, ResponseHeader, PROTOCOL_VERSION,
@@ -85,6 +89,28 @@ fn requests() -> Vec<(String, RequestHeader, Vec<u64>)> {
     out.push(("session-rank".into(), h, p));
     let (h, p) = encode_session_close(30, 1 << 32 | 1);
     out.push(("session-close".into(), h, p));
+    // The sharded kinds: an opening of each body (one with an empty shard), a step with every
+    // reduction, a close.
+    let shard = ShardIndex { index: 1, count: 3 };
+    let (h, p) = request(8, 10, 8, Objective::Amf).encode_shard_open(31, shard);
+    out.push(("shard-open".into(), h, p));
+    let mut empty = request(8, 0, 8, Objective::Vtl);
+    empty.target_tasks = Some(vec![]);
+    let (h, p) = empty.encode_shard_open(32, ShardIndex { index: 0, count: 2 });
+    out.push(("shard-open-empty".into(), h, p));
+    let (h, p) = pool_request().encode_shard_open(33, shard);
+    out.push(("shard-pool-open".into(), h, p));
+    let reductions = Reductions {
+        sum: vec![1.5, 2.0, -0.25],
+        max: vec![0.0, -3.0],
+        values: Some((vec![2.0, 1.0, 4.0, 0.5, 1.0], vec![2, 0, 3])),
+        rows: Some(((0..24).map(|i| i as f32 * 0.1).collect(), vec![1, 0, 2])),
+        row_width: 8,
+    };
+    let (h, p) = encode_shard_step(34, 1 << 32 | 2, 4, &reductions);
+    out.push(("shard-step".into(), h, p));
+    let (h, p) = encode_shard_close(35, 1 << 32 | 2);
+    out.push(("shard-close".into(), h, p));
     out
 }
 
@@ -144,8 +170,37 @@ fn answers() -> Vec<(String, ResponseHeader, Vec<u64>)> {
         let (h, p) = encode_answer(7, &answer);
         out.push((name.to_string(), h, p));
     }
+    for (name, progress) in [
+        (
+            "shard-progress",
+            ShardProgress {
+                next_step: 3,
+                sum: vec![0.5, 0.25, 2.0],
+                max: vec![-1.0],
+                values: vec![1.0, 2.0],
+                rows: (0..12).map(|i| i as f32).collect(),
+                row_width: 4,
+            },
+        ),
+        (
+            "shard-progress-sum",
+            ShardProgress {
+                next_step: 7,
+                sum: vec![0.125; 9],
+                ..ShardProgress::default()
+            },
+        ),
+    ] {
+        let (h, p) = encode_shard_progress(8, 1 << 32 | 2, &progress);
+        out.push((name.to_string(), h, p));
+    }
     for (name, code, field) in [
         ("error-non-finite", ErrorCode::NonFinite, FieldId::Targets),
+        (
+            "error-unknown-ranking",
+            ErrorCode::UnknownRanking,
+            FieldId::RankingId,
+        ),
         ("error-limit", ErrorCode::LimitExceeded, FieldId::Payload),
         ("error-internal", ErrorCode::Internal, FieldId::Payload),
     ] {

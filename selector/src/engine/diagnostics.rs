@@ -10,6 +10,17 @@ pub(crate) fn task_diagnostics(
     target_tasks: Option<&[u32]>,
     target_variances: Option<&[f64]>,
 ) -> Vec<TaskDiagnostics> {
+    let (sums, counts) = task_sums(n_tasks, target_tasks, target_variances);
+    from_sums(&sums, &counts)
+}
+
+/// Per task: Σ v_a over its target rows and their number (zeros without `target_tasks`): the
+/// parts of the diagnostics that add up over the shards of a sharded ranking.
+pub(crate) fn task_sums(
+    n_tasks: usize,
+    target_tasks: Option<&[u32]>,
+    target_variances: Option<&[f64]>,
+) -> (Vec<f64>, Vec<u32>) {
     let mut sums = vec![0.0; n_tasks];
     let mut counts = vec![0u32; n_tasks];
     if let (Some(tasks), Some(vars)) = (target_tasks, target_variances) {
@@ -18,7 +29,12 @@ pub(crate) fn task_diagnostics(
             counts[t as usize] += 1;
         }
     }
-    (0..n_tasks)
+    (sums, counts)
+}
+
+/// The diagnostics of per-task sums and counts (see [`task_sums`]).
+pub(crate) fn from_sums(sums: &[f64], counts: &[u32]) -> Vec<TaskDiagnostics> {
+    (0..sums.len())
         .map(|t| TaskDiagnostics {
             task: t as u32,
             mean_posterior_variance: if counts[t] > 0 {

@@ -47,7 +47,44 @@ pub(crate) struct GainEvaluator<'p, 'a> {
     variances: Option<Vec<f64>>,
 }
 
+/// What a [`GainEvaluator`] carries from one greedy step to the next, without the problem it
+/// borrows: a sharded ranking keeps it between two requests and resumes it on the problem
+/// rebuilt from the same request (see [`super::shard`]).
+pub(crate) struct EvaluatorState {
+    strategy: Strategy,
+    variances: Option<Vec<f64>>,
+}
+
+impl EvaluatorState {
+    /// Bytes it holds (the target variances, the `vtl` second moment).
+    pub(crate) fn bytes(&self) -> usize {
+        let v = self.variances.as_ref().map_or(0, |v| v.len() * 8);
+        let g = match &self.strategy {
+            Strategy::VtlMoment(g) => g.bytes(),
+            _ => 0,
+        };
+        v + g
+    }
+}
+
 impl<'p, 'a> GainEvaluator<'p, 'a> {
+    /// What carries to the next step.
+    pub(crate) fn into_state(self) -> EvaluatorState {
+        EvaluatorState {
+            strategy: self.strategy,
+            variances: self.variances,
+        }
+    }
+
+    /// The evaluator of `state` on `p`, which must be the problem `state` was made on.
+    pub(crate) fn resume(p: &'p Problem<'a>, state: EvaluatorState) -> Self {
+        Self {
+            p,
+            strategy: state.strategy,
+            variances: state.variances,
+        }
+    }
+
     /// `objective` must be `amf`, `vtl` or `uncertainty`; `post` is the conditioned posterior.
     pub(crate) fn new(
         p: &'p Problem<'a>,

@@ -23,19 +23,24 @@ pub(crate) fn feature_scale(
     } else {
         1.0
     };
+    scale_of_kappa(params.prior_var, kappa)
+}
+
+/// sqrt(σ_p²/κ) for a given κ (the mean squared norm of the targets; of every shard's targets
+/// in a sharded ranking), refusing a zero or non-finite κ or scale.
+pub(crate) fn scale_of_kappa(prior_var: f64, kappa: f64) -> Result<f64, EngineError> {
     if !(kappa > 0.0 && kappa.is_finite()) {
         return Err(EngineError::invalid(
             "targets",
             "cannot normalize: mean squared norm of target rows is 0",
         ));
     }
-    let scale = (params.prior_var / kappa).sqrt();
+    let scale = (prior_var / kappa).sqrt();
     if !(scale > 0.0 && scale.is_finite()) {
         return Err(EngineError::numerical(
             "prior_var",
             format!(
-                "kernel scale sqrt(prior_var/kappa) = sqrt({}/{kappa}) is not a positive finite number",
-                params.prior_var
+                "kernel scale sqrt(prior_var/kappa) = sqrt({prior_var}/{kappa}) is not a positive finite number",
             ),
         ));
     }
@@ -49,6 +54,11 @@ pub(crate) fn mean_squared_norm(rows: MatrixView<'_, f32>) -> f64 {
     if rows.rows == 0 {
         return 0.0;
     }
+    sum_squared_norms(rows) / rows.rows as f64
+}
+
+/// Σ over rows of ‖φ‖² (see [`mean_squared_norm`]); 0 for no rows.
+pub(crate) fn sum_squared_norms(rows: MatrixView<'_, f32>) -> f64 {
     let mut lanes = [0.0f64; 8];
     let mut chunks = rows.data.chunks_exact(8);
     for c in &mut chunks {
@@ -62,7 +72,7 @@ pub(crate) fn mean_squared_norm(rows: MatrixView<'_, f32>) -> f64 {
         .iter()
         .map(|&x| f64::from(x) * f64::from(x))
         .sum();
-    (lanes.iter().sum::<f64>() + tail) / rows.rows as f64
+    lanes.iter().sum::<f64>() + tail
 }
 
 /// Writes ψ of rows `rows` of `src` into the leading `rows.len()` columns of `dst` (`d × ≥ len`).

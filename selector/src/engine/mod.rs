@@ -25,6 +25,7 @@
 //! - `cross`: the streamed target × panel GEMMs and the per-block gain reductions;
 //! - `gains`: per-step gains of `amf`, `vtl`, `uncertainty`, and what a pick changes;
 //! - `moment`: `vtl` through the target second moment when N > d;
+//! - `shard`: one shard of a sharded ranking, stepped by reductions over every shard;
 //! - `single`: `vtl` over one-row blocks, updated by rank one between greedy steps;
 //! - `sampling`: beyond the exact budget, a weighted task-stratified sample of the targets;
 //! - `scores`: block gains → task scores, ranking order and tie-breaks;
@@ -55,10 +56,11 @@ mod plan;
 mod posterior;
 mod problem;
 mod profile;
-mod rng;
+pub(crate) mod rng;
 mod sampling;
 mod scores;
 mod session;
+mod shard;
 mod single;
 mod variances;
 
@@ -73,6 +75,7 @@ pub use plan::{Precision, Tuning};
 pub use posterior::Space;
 pub use profile::{PhaseStat, Phases, Profile, SamplingReport, TaskEstimate};
 pub use session::{kappa_of, SessionPosterior};
+pub use shard::{Advance, ShardEngine, TargetTotals};
 
 use posterior::Posterior;
 use problem::Problem;

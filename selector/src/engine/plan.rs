@@ -26,6 +26,15 @@ pub enum Precision {
     F64,
 }
 
+impl From<amf_bridge::view::ProductPrecision> for Precision {
+    fn from(p: amf_bridge::view::ProductPrecision) -> Self {
+        match p {
+            amf_bridge::view::ProductPrecision::F32 => Precision::F32,
+            amf_bridge::view::ProductPrecision::F64 => Precision::F64,
+        }
+    }
+}
+
 /// Knobs that change how, not what, the engine computes. Results depend on them only through
 /// round-off (f32, summation order).
 #[derive(Debug, Clone, Copy, PartialEq)]

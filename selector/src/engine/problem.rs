@@ -69,12 +69,38 @@ impl<'a> Problem<'a> {
         tuning: &Tuning,
         fixed_scale: Option<f64>,
     ) -> Result<Self, EngineError> {
+        Self::build(req, opts, tuning, Normalisation::Local { fixed_scale })
+    }
+
+    /// One shard of a sharded ranking: the request's targets are this shard's (possibly
+    /// none), the kernel scale and the weight normaliser are the whole ranking's, reduced over
+    /// every shard, and the plan is made for the whole ranking's `n_targets` (so every shard
+    /// computes the same way the single host would).
+    pub(crate) fn for_shard(
+        req: &RankRequestView<'a>,
+        opts: &EngineOptions,
+        tuning: &Tuning,
+        totals: &ShardTotals,
+    ) -> Result<Self, EngineError> {
+        Self::build(req, opts, tuning, Normalisation::Shard(*totals))
+    }
+
+    fn build(
+        req: &RankRequestView<'a>,
+        opts: &EngineOptions,
+        tuning: &Tuning,
+        normalisation: Normalisation,
+    ) -> Result<Self, EngineError> {
         let req = *req;
         let dim = req.dim();
         check_matrix("targets", req.targets, dim)?;
         check_matrix("conditioning", req.conditioning, dim)?;
         check_matrix("candidates", req.candidates, dim)?;
-        if req.targets.rows == 0 {
+        let shard = match normalisation {
+            Normalisation::Shard(totals) => Some(totals),
+            Normalisation::Local { .. } => None,
+        };
+        if req.targets.rows == 0 && shard.is_none() {
             return Err(EngineError::invalid(
                 "targets",
                 "at least one target row is required",
@@ -84,7 +110,10 @@ impl<'a> Problem<'a> {
         let n_targets = req.targets.rows;
         let n_blocks = req.n_blocks();
 
-        let target_weights = normalised_target_weights(req.target_weights, n_targets)?;
+        let target_weights = match shard {
+            None => normalised_target_weights(req.target_weights, n_targets)?,
+            Some(totals) => shard_target_weights(req.target_weights, n_targets, &totals)?,
+        };
         if let Some(tasks) = req.target_tasks {
             check_len("target_tasks", tasks.len(), n_targets)?;
             check_ids("target_tasks", tasks, n_tasks)?;
@@ -106,10 +135,17 @@ impl<'a> Problem<'a> {
             task_blocks[t as usize].push(b);
         }
 
-        let scale = match fixed_scale {
-            Some(scale) => scale,
-            None => kernel::feature_scale(&req.params, req.targets)?,
+        let scale = match normalisation {
+            Normalisation::Local {
+                fixed_scale: Some(scale),
+            }
+            | Normalisation::Shard(ShardTotals { scale, .. }) => scale,
+            Normalisation::Local { fixed_scale: None } => {
+                kernel::feature_scale(&req.params, req.targets)?
+            }
         };
+        // The plan is the whole ranking's: a shard plans with every shard's target rows.
+        let plan_targets = shard.map_or(n_targets, |t| t.n_targets);
         let threads = opts.threads.max(1);
         // Below d ≈ 128 a d×d factorisation takes microseconds; splitting it costs more.
         let big_par = if threads > 1 && dim >= 128 {
@@ -118,14 +154,14 @@ impl<'a> Problem<'a> {
             Par::Seq
         };
         let objective = req.params.objective;
-        let (n, r, d) = (n_targets as f64, req.candidates.rows as f64, dim as f64);
+        let (n, r, d) = (plan_targets as f64, req.candidates.rows as f64, dim as f64);
         // The moment route pays R·d² + d³ per step (plus N·d² once); the per-target route N·R·d.
         let vtl_moment = objective == Objective::Vtl && n * r * d > r * d * d + d * d * d;
         let per_target =
             matches!(objective, Objective::Amf) || (objective == Objective::Vtl && !vtl_moment);
         let steps = (req.params.batch_size as usize).max(1);
         let sizes = Sizes {
-            n_targets,
+            n_targets: plan_targets,
             n_candidates: req.candidates.rows,
             dim,
             n_conditioning: req.conditioning.rows,
@@ -139,8 +175,12 @@ impl<'a> Problem<'a> {
         } else {
             0.0
         };
-        let precision = tuning
+        // The request's choice, else the tuning's, else f32 for large cross products.
+        let precision = req
+            .params
             .precision
+            .map(Precision::from)
+            .or(tuning.precision)
             .unwrap_or(if cross_flops >= tuning.f32_min_flops {
                 Precision::F32
             } else {
@@ -217,6 +257,49 @@ impl<'a> Problem<'a> {
             }
         }
         best
+    }
+}
+
+/// What one shard of a sharded ranking needs to know of every shard's targets.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub(crate) struct ShardTotals {
+    /// sqrt(σ_p²/κ) with κ over every shard's target rows.
+    pub scale: f64,
+    /// Σ ω over every shard's target rows (a row without `target_weights` weighs 1).
+    pub weight_total: f64,
+    /// Target rows of every shard.
+    pub n_targets: usize,
+}
+
+/// How the kernel scale and the target weights are fixed.
+#[derive(Debug, Clone, Copy)]
+enum Normalisation {
+    /// From the request's own targets (a given scale: a session's).
+    Local { fixed_scale: Option<f64> },
+    /// From totals over every shard of a sharded ranking.
+    Shard(ShardTotals),
+}
+
+/// ω of one shard's rows normalised by the whole ranking's total (a missing `target_weights`
+/// weighs every row 1, so that the union is uniform).
+fn shard_target_weights(
+    weights: Option<&[f32]>,
+    n_targets: usize,
+    totals: &ShardTotals,
+) -> Result<Vec<f64>, EngineError> {
+    let total = totals.weight_total;
+    if !(total > 0.0 && total.is_finite()) {
+        return Err(EngineError::invalid(
+            "target_weights",
+            "the target weights of every shard sum to 0: at least one must be positive",
+        ));
+    }
+    match weights {
+        None => Ok(vec![1.0 / total; n_targets]),
+        Some(w) => {
+            check_len("target_weights", w.len(), n_targets)?;
+            Ok(w.iter().map(|&x| f64::from(x) / total).collect())
+        }
     }
 }
 
