@@ -880,8 +880,9 @@ def decode_shard_answer(
     request_id: int,
     round_trip: float,
 ) -> ShardProgress | Ranking:
-    """Decode the answer to a sharded kind: a :class:`ShardProgress`, or (after the last step)
-    the :class:`Ranking`.
+    """Decode the answer to a sharded kind.
+
+    It is a :class:`ShardProgress`, or (after the last step) the :class:`Ranking`.
 
     Raises
     ------
@@ -891,7 +892,9 @@ def decode_shard_answer(
         If the selector refused the request.
     """
     _check_envelope(header, request_id)
-    fields = {int(header.sections[i].field) for i in range(min(int(header.n_sections), MAX_SECTIONS))}
+    fields = {
+        int(header.sections[i].field) for i in range(min(int(header.n_sections), MAX_SECTIONS))
+    }
     if int(Field.SHARD_NEXT_STEP) not in fields:
         return decode_response(
             header, payload_address, available_bytes, request_id=request_id, round_trip=round_trip

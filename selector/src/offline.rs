@@ -7,7 +7,8 @@
 //! `kind` (a string: `rank`, the default, `pool` or `gp`), `objective` (a string), `noise_var`,
 //! `prior_var`, `normalize`, `batch_size`, `seed`, `n_tasks`, and for pool and GP requests
 //! `temperature` and `max_proxies`, for GP requests `kernel` (a string: `rbf` or `matern52`),
-//! `state_lengthscale` and `task_lengthscale`. An array present with zero rows is sent as such
+//! `state_lengthscale` and `task_lengthscale`, and `precision` (a string: `f32` or `f64`). An
+//! array present with zero rows is sent as such
 //! (for pool and GP requests, an explicitly empty conditioning set).
 
 use std::collections::BTreeMap;
@@ -18,7 +19,7 @@ use std::time::Instant;
 use amf_bridge::error::WireError;
 use amf_bridge::outcome::Answer;
 use amf_bridge::request::RequestParams;
-use amf_bridge::view::{Kernel, Objective};
+use amf_bridge::view::{Kernel, Objective, ProductPrecision};
 use amf_bridge::wire::{
     DType, ErrorCode, FieldId, RequestHeader, RequestKind, SectionEntry, MAX_SECTIONS,
     SECTION_ALIGN,
@@ -63,7 +64,7 @@ const ARRAY_FIELDS: [(FieldId, DType); 18] = [
     (FieldId::ConditioningTasks, DType::U32),
 ];
 
-const PARAM_FIELDS: [FieldId; 13] = [
+const PARAM_FIELDS: [FieldId; 14] = [
     FieldId::Kind,
     FieldId::ObjectiveParam,
     FieldId::NoiseVar,
@@ -77,6 +78,7 @@ const PARAM_FIELDS: [FieldId; 13] = [
     FieldId::KernelParam,
     FieldId::StateLengthscale,
     FieldId::TaskLengthscale,
+    FieldId::Precision,
 ];
 
 fn bad(code: ErrorCode, field: FieldId, message: String) -> WireError {
@@ -250,6 +252,15 @@ fn params(arrays: &BTreeMap<String, NpyArray>) -> Result<RequestParams, WireErro
         p.seed = s;
     }
     p.n_tasks = scalar_int(arrays, FieldId::NTasks, u32::MAX as u64)?.map(|n| n as u32);
+    if let Some(name) = scalar_str(arrays, FieldId::Precision)? {
+        p.precision = Some(ProductPrecision::from_name(name).ok_or_else(|| {
+            bad(
+                ErrorCode::BadParameter,
+                FieldId::Precision,
+                format!("precision {name:?} is unknown; use \"f32\" or \"f64\""),
+            )
+        })?);
+    }
     Ok(p)
 }
 

@@ -552,6 +552,10 @@ def test_kernel_and_kind_codes():
         "session_append": 6,
         "session_rank": 7,
         "session_close": 8,
+        "shard_open": 9,
+        "shard_pool_open": 10,
+        "shard_step": 11,
+        "shard_close": 12,
     }
     header = wire.RequestHeader()
     assert wire.RequestHeader.kernel.offset == 76

@@ -3,7 +3,8 @@
 Started by ``test_distributed.py`` once per rank, like ``torchrun`` would (``RANK``,
 ``WORLD_SIZE``, ``MASTER_ADDR``, ``MASTER_PORT``): it joins a gloo group over loopback, connects
 to its own selector (``AMF_INSTANCE``), runs every case of the pickled case list through
-``amf_selector.distributed`` and pickles what each returned or raised to ``OUT/rank<r>.pkl``.
+``amf_selector.distributed`` (``tests/python/sharded_support.py``) and pickles what each
+returned or raised to ``OUT/rank<r>.pkl``.
 
 ``AMF_FAULT`` makes this rank misbehave mid-ranking, at its ``AMF_FAULT_AT``-th collective:
 ``kill-selector`` (SIGKILL to ``AMF_SELECTOR_PID``), ``restart-selector`` (SIGKILL, then a new
@@ -18,7 +19,6 @@ import pickle
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 from typing import Any
 
@@ -27,6 +27,9 @@ import torch.distributed as dist
 
 import amf_selector
 from amf_selector import distributed
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "python"))
+from sharded_support import run_cases  # noqa: E402
 
 
 class FaultyCollectives(distributed.TorchCollectives):
@@ -39,6 +42,7 @@ class FaultyCollectives(distributed.TorchCollectives):
         self.calls = 0
 
     def all_gather(self, array: np.ndarray) -> np.ndarray:
+        """Count the call (and inject the fault at the chosen one), then gather."""
         self.calls += 1
         if self.calls == self.at:
             inject(self.fault)
@@ -65,34 +69,6 @@ def inject(fault: str) -> None:
         Path(os.environ["AMF_RESTARTED_PID_FILE"]).write_text(str(proc.pid))
 
 
-def run_case(client: amf_selector.Client, case: dict[str, Any], rank: int, coll: Any) -> dict:
-    """Run one case; return its answer or its error, and how long it took."""
-    fields = dict(case["shared"])
-    fields.update(case["local"][rank])
-    function = distributed.rank if case["kind"] == "rank" else distributed.rank_pool
-    stats: dict[str, Any] = {}
-    start = time.monotonic()
-    try:
-        ranking = function(client, group=coll, stats=stats, **fields)
-    except Exception as err:  # recorded for the test to judge
-        return {
-            "error": type(err).__name__,
-            "message": str(err),
-            "seconds": time.monotonic() - start,
-        }
-    return {
-        "tasks": ranking.tasks,
-        "scores": ranking.scores,
-        "picks": ranking.picks,
-        "mean_posterior_variance": ranking.diagnostics.mean_posterior_variance,
-        "effective_sample_size": ranking.diagnostics.effective_sample_size,
-        "n_targets": ranking.diagnostics.n_targets,
-        "timings": ranking.timings,
-        "stats": stats,
-        "seconds": time.monotonic() - start,
-    }
-
-
 def main() -> None:
     cases_path, out = Path(sys.argv[1]), Path(sys.argv[2])
     timeout = float(os.environ.get("AMF_COLLECTIVE_TIMEOUT", "30"))
@@ -105,10 +81,8 @@ def main() -> None:
         if fault
         else distributed.TorchCollectives(timeout=timeout)
     )
-    results = []
     with amf_selector.Client(os.environ["AMF_INSTANCE"], timeout=timeout) as client:
-        for case in cases:
-            results.append(run_case(client, case, rank, coll))
+        results = run_cases(client, cases, rank, coll)
     (out / f"rank{rank}.pkl").write_bytes(pickle.dumps(results))
     dist.destroy_process_group()
 

@@ -11,295 +11,18 @@ rank raise within a bounded time.
 
 from __future__ import annotations
 
-import os
-import pickle
-import socket
-import subprocess
-import sys
-import time
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pytest
-from reference import reference_pool, reference_rank
-from selector_support import RunningSelector, selector_binary, unique_instance
-
-import amf_selector
+from sharded_support import check_answers, generic_case, pool_case, run_job, without_union
 
 WORKER = Path(__file__).with_name("distributed_worker.py")
-JOB_TIMEOUT = 150.0
-# Scores of one host and of the shards in f64 differ by summation order only.
-SCORE_RTOL = 1e-6
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-def run_job(
-    cases: list[dict[str, Any]],
-    world: int,
-    tmp_path: Path,
-    *,
-    fault: dict[str, str] | None = None,
-    timeout: float = 30.0,
-) -> list[list[dict[str, Any]] | None]:
-    """Run ``cases`` on ``world`` ranks (each with its own selector); every rank's results
-    (None for a rank that died)."""
-    binary = selector_binary()
-    selectors = [
-        RunningSelector(binary, unique_instance(f"shard{r}"), tmp_path) for r in range(world)
-    ]
-    restarted = tmp_path / "restarted.pid"
-    try:
-        for s in selectors:
-            s.wait_ready()
-        (tmp_path / "cases.pkl").write_bytes(pickle.dumps(cases))
-        port = free_port()
-        procs = []
-        for r in range(world):
-            env = dict(
-                os.environ,
-                RANK=str(r),
-                WORLD_SIZE=str(world),
-                MASTER_ADDR="127.0.0.1",
-                MASTER_PORT=str(port),
-                AMF_INSTANCE=selectors[r].instance,
-                AMF_COLLECTIVE_TIMEOUT=str(timeout),
-                OMP_NUM_THREADS="1",
-            )
-            if fault is not None and int(fault["rank"]) == r:
-                env.update(
-                    AMF_FAULT=fault["fault"],
-                    AMF_FAULT_AT=fault["at"],
-                    AMF_SELECTOR_PID=str(selectors[r].proc.pid),
-                    AMF_SELECTOR_BIN=str(binary),
-                    AMF_SELECTOR_LOG=str(tmp_path / "restarted.stderr.log"),
-                    AMF_RESTARTED_PID_FILE=str(restarted),
-                )
-            log = open(tmp_path / f"rank{r}.log", "wb")  # noqa: SIM115 (closed below)
-            procs.append(
-                (
-                    subprocess.Popen(
-                        [sys.executable, str(WORKER), str(tmp_path / "cases.pkl"), str(tmp_path)],
-                        env=env,
-                        stdout=log,
-                        stderr=subprocess.STDOUT,
-                    ),
-                    log,
-                )
-            )
-        deadline = time.monotonic() + JOB_TIMEOUT
-        for proc, log in procs:
-            try:
-                proc.wait(max(1.0, deadline - time.monotonic()))
-            except subprocess.TimeoutExpired:
-                for p, _ in procs:
-                    p.kill()
-                pytest.fail(f"the job did not end within {JOB_TIMEOUT} s (a rank hangs)")
-            finally:
-                log.close()
-        results: list[list[dict[str, Any]] | None] = []
-        for r in range(world):
-            path = tmp_path / f"rank{r}.pkl"
-            dead = fault is not None and fault["fault"] == "exit" and int(fault["rank"]) == r
-            if dead:
-                results.append(None)
-                continue
-            assert path.is_file(), (tmp_path / f"rank{r}.log").read_text(errors="replace")
-            results.append(pickle.loads(path.read_bytes()))
-        return results
-    finally:
-        for s in selectors:
-            s.stop()
-        if restarted.is_file():
-            pid = int(restarted.read_text())
-            try:
-                os.kill(pid, 15)
-            except ProcessLookupError:
-                pass
-
-
-# ---------------------------------------------------------------------------------------------
-# Cases: deterministic random requests cut into shards
-
-
-def generic_case(
-    seed: int, sizes: list[int], objective: str, *, d: int = 8, batch_size: int = 3
-) -> dict[str, Any]:
-    """A generic request whose targets are cut into shards of ``sizes`` rows."""
-    rng = np.random.default_rng(seed)
-    n = sum(sizes)
-    block_rows = [2, 1, 3, 2, 1, 2, 3]
-    block_task = np.array([0, 1, 1, 2, 0, 3, 2], dtype=np.uint32)
-    candidate_block = np.repeat(np.arange(len(block_rows), dtype=np.uint32), block_rows)
-    targets = rng.normal(size=(n, d)).astype(np.float32)
-    weights = rng.uniform(0.2, 1.5, size=n).astype(np.float32)
-    tasks = rng.integers(0, 5, size=n).astype(np.uint32)
-    shared = {
-        "candidates": rng.normal(size=(len(candidate_block), d)).astype(np.float32),
-        "candidate_block": candidate_block,
-        "block_task": block_task,
-        "block_weight": rng.uniform(0.3, 1.0, size=len(block_rows)).astype(np.float32),
-        "conditioning": rng.normal(size=(6, d)).astype(np.float32),
-        "task_counts": np.array([2, 0, 1, 3, 1], dtype=np.uint32),
-        "objective": objective,
-        "batch_size": batch_size,
-        "seed": seed,
-        "noise_var": 0.05,
-        "precision": "f64",
-    }
-    local = []
-    start = 0
-    for size in sizes:
-        rows = slice(start, start + size)
-        start += size
-        local.append(
-            {"targets": targets[rows], "target_weights": weights[rows], "target_tasks": tasks[rows]}
-        )
-    union = dict(shared, targets=targets, target_weights=weights, target_tasks=tasks)
-    return {"kind": "rank", "shared": shared, "local": local, "union": union}
-
-
-def pool_case(
-    seed: int, trajectories: list[list[int]], objective: str, *, max_proxies: int = 0, d: int = 6
-) -> dict[str, Any]:
-    """A pool whose trajectories (their state counts, per rank) are cut into shards."""
-    rng = np.random.default_rng(seed)
-    t = 3
-    lengths = [n for shard in trajectories for n in shard]
-    m, s = len(lengths), sum(lengths)
-    emb = rng.normal(size=(t, s, d)).astype(np.float32)
-    traj_task = (np.arange(m) % t).astype(np.uint32)
-    loglik = (rng.normal(size=(m, t)) * 3.0).astype(np.float32)
-    shared = {
-        "task_weights": np.array([1.0, 0.5, 2.0], dtype=np.float32),
-        "task_counts": np.array([1, 0, 2], dtype=np.uint32),
-        "objective": objective,
-        "batch_size": 3,
-        "temperature": 0.8,
-        "max_proxies": max_proxies,
-        "precision": "f64",
-    }
-    local = []
-    first_state, first_traj = 0, 0
-    for shard in trajectories:
-        n_states = sum(shard)
-        states = slice(first_state, first_state + n_states)
-        ids = slice(first_traj, first_traj + len(shard))
-        local.append(
-            {
-                "pool_embeddings": emb[:, states],
-                "pool_traj": np.repeat(np.arange(len(shard), dtype=np.uint32), shard),
-                "traj_task": traj_task[ids],
-                "traj_loglik": loglik[ids],
-            }
-        )
-        first_state += n_states
-        first_traj += len(shard)
-    union = dict(
-        shared,
-        pool_embeddings=emb,
-        pool_traj=np.repeat(np.arange(m, dtype=np.uint32), lengths),
-        traj_task=traj_task,
-        traj_loglik=loglik,
-    )
-    return {"kind": "rank_pool", "shared": shared, "local": local, "union": union}
-
-
-def without_union(case: dict[str, Any]) -> dict[str, Any]:
-    return {k: v for k, v in case.items() if k != "union"}
-
-
-def single_host(client: amf_selector.Client, case: dict[str, Any]) -> amf_selector.Ranking:
-    if case["kind"] == "rank":
-        return client.rank(**case["union"])
-    return client.rank_pool(**case["union"])
-
-
-def reference(case: dict[str, Any]) -> Any:
-    union = {k: v for k, v in case["union"].items() if k != "precision"}
-    if case["kind"] == "rank":
-        return reference_rank(**union)
-    return reference_pool(**union)
-
-
-def check_answers(
-    client: amf_selector.Client, cases: list[dict[str, Any]], results: list[Any]
-) -> None:
-    """Every rank's answer is the same, and equals one host's and the reference's."""
-    for i, case in enumerate(cases):
-        answers = [r[i] for r in results]
-        for a in answers:
-            assert "error" not in a, f"case {i}: {a.get('message')}"
-        first = answers[0]
-        for other in answers[1:]:
-            for key in ("tasks", "scores", "picks", "mean_posterior_variance", "n_targets"):
-                np.testing.assert_array_equal(other[key], first[key], err_msg=f"case {i} {key}")
-        one = single_host(client, case)
-        what = f"case {i} ({case['kind']} {case['shared']['objective']})"
-        assert first["picks"].tolist() == one.picks.tolist(), what
-        assert first["tasks"].tolist() == one.tasks.tolist(), what
-        np.testing.assert_allclose(first["scores"], one.scores, rtol=SCORE_RTOL, err_msg=what)
-        np.testing.assert_allclose(
-            first["mean_posterior_variance"],
-            one.diagnostics.mean_posterior_variance,
-            rtol=SCORE_RTOL,
-            err_msg=what,
-        )
-        assert first["n_targets"].tolist() == one.diagnostics.n_targets.tolist(), what
-        if case["kind"] == "rank_pool":
-            np.testing.assert_allclose(
-                first["effective_sample_size"],
-                one.diagnostics.effective_sample_size,
-                rtol=SCORE_RTOL,
-                err_msg=what,
-            )
-        ref = reference(case)
-        assert first["picks"].tolist() == list(ref.picks), f"{what} vs the numpy reference"
-        assert first["tasks"].tolist() == ref.tasks.tolist(), f"{what} vs the numpy reference"
-        np.testing.assert_allclose(first["scores"], ref.scores, rtol=1e-5, atol=1e-12, err_msg=what)
-
-
-# ---------------------------------------------------------------------------------------------
-# Tests
-
-
-def test_two_ranks_equal_one_host_for_every_objective(client, tmp_path):
-    cases = [
-        generic_case(1, [9, 14], "amf"),
-        generic_case(2, [14, 9], "vtl"),
-        generic_case(3, [30, 4], "vtl", d=6),  # N > d: vtl through the second moment
-        generic_case(4, [5, 7], "uniform"),
-        generic_case(5, [7, 5], "rebalance"),
-        pool_case(6, [[2, 3, 1], [4, 2]], "amf"),
-        pool_case(7, [[1], [3, 2, 2]], "vtl", max_proxies=2),
-    ]
-    results = run_job([without_union(c) for c in cases], 2, tmp_path)
-    check_answers(client, cases, results)
-    stats = results[0][0]["stats"]
-    # The totals, then one round per pick, then the round that checks the answers agree.
-    assert stats["rounds"] == 1 + 3 + 1 and stats["collectives"] > 0
-    # A greedy step of a generic ranking reduces its K block gains, 8 bytes each.
-    assert stats["round_bytes"][-1] == 8 * 7
-
-
-def test_three_ranks_with_an_empty_shard_equal_one_host(client, tmp_path):
-    cases = [
-        generic_case(11, [10, 0, 7], "amf"),
-        generic_case(12, [0, 25, 6], "vtl", d=6),
-        pool_case(13, [[2, 2], [], [3, 1, 2]], "amf", max_proxies=3),
-        pool_case(14, [[1, 1], [2], [4]], "rebalance"),
-    ]
-    results = run_job([without_union(c) for c in cases], 3, tmp_path)
-    check_answers(client, cases, results)
-
-
-def test_ranks_that_disagree_fail_on_every_rank_before_any_selector_work(tmp_path):
-    base = without_union(generic_case(21, [6, 6], "amf"))
+def disagreeing_cases(base: dict[str, Any]) -> list[dict[str, Any]]:
+    """Return ``base`` with one field changed on rank 1: candidates, objective, batch size, d."""
 
     def differ(key: str, value: Any) -> dict[str, Any]:
         case = {**base, "shared": dict(base["shared"])}
@@ -309,20 +32,71 @@ def test_ranks_that_disagree_fail_on_every_rank_before_any_selector_work(tmp_pat
 
     other = base["shared"]["candidates"].copy()
     other[0, 0] += 1.0
-    cases = [
+    return [
         differ("candidates", other),
         differ("objective", "vtl"),
         differ("batch_size", 2),
         differ("targets", np.zeros((3, 5), dtype=np.float32)),  # another d
-        base,  # the group is still usable afterwards
     ]
-    results = run_job(cases, 2, tmp_path)
+
+
+#: The fields ``disagreeing_cases`` change, in order.
+DISAGREEING = ["candidates", "objective", "batch_size", "d"]
+
+
+@pytest.fixture(scope="module")
+def two_ranks(tmp_path_factory):
+    """Run one 2-rank job for the tests below.
+
+    Every objective, generic and pool, then inputs that disagree, then a good case again (the
+    group stays usable).
+    """
+    equal = [
+        generic_case(1, [9, 14], "amf"),
+        generic_case(2, [14, 9], "vtl"),
+        generic_case(3, [30, 4], "vtl", d=6),  # N > d: vtl through the second moment
+        generic_case(4, [5, 7], "uniform"),
+        generic_case(5, [7, 5], "rebalance"),
+        pool_case(6, [[2, 3, 1], [4, 2]], "amf"),
+        pool_case(7, [[1], [3, 2, 2]], "vtl", max_proxies=2),
+    ]
+    disagree = disagreeing_cases(without_union(generic_case(21, [6, 6], "amf")))
+    cases = [without_union(c) for c in equal] + disagree + [without_union(equal[0])]
+    results = run_job(cases, 2, tmp_path_factory.mktemp("two-ranks"), WORKER)
+    return equal, results
+
+
+def test_two_ranks_equal_one_host_for_every_objective(client, two_ranks):
+    equal, results = two_ranks
+    check_answers(client, equal, [r[: len(equal)] for r in results])
+    stats = results[0][0]["stats"]
+    # The totals, then one round per pick, then the round that checks the answers agree.
+    assert stats["rounds"] == 1 + 3 + 1 and stats["collectives"] > 0
+    # A greedy step of a generic ranking reduces its K block gains, 8 bytes each.
+    assert stats["round_bytes"][-1] == 8 * 7
+
+
+def test_ranks_that_disagree_fail_on_every_rank_and_the_group_goes_on(two_ranks):
+    equal, results = two_ranks
     for rank_results in results:
-        for i, field in enumerate(["candidates", "objective", "batch_size", "d"]):
-            got = rank_results[i]
+        for i, field in enumerate(DISAGREEING):
+            got = rank_results[len(equal) + i]
             assert got.get("error") == "ShardedRankingError", got
             assert f"disagree on {field} " in got["message"], got["message"]
-        assert "error" not in rank_results[4], rank_results[4]
+        last = rank_results[-1]
+        assert "error" not in last, last
+        np.testing.assert_array_equal(last["scores"], rank_results[0]["scores"])
+
+
+def test_three_ranks_with_an_empty_shard_equal_one_host(client, tmp_path):
+    cases = [
+        generic_case(11, [10, 0, 7], "amf"),
+        generic_case(12, [0, 25, 6], "vtl", d=6),
+        pool_case(13, [[2, 2], [], [3, 1, 2]], "amf", max_proxies=3),
+        pool_case(14, [[1, 1], [2], [4]], "rebalance"),
+    ]
+    results = run_job([without_union(c) for c in cases], 3, tmp_path, WORKER)
+    check_answers(client, cases, results)
 
 
 @pytest.mark.parametrize("fault", ["kill-selector", "restart-selector"])
@@ -330,7 +104,7 @@ def test_a_selector_lost_mid_ranking_fails_every_rank(tmp_path, fault):
     case = without_union(generic_case(31, [40, 30], "amf", batch_size=6))
     # The 5th all-gather is the header of the second round: the ranking is open on both
     # selectors and rank 1's is lost between two steps.
-    results = run_job([case], 2, tmp_path, fault={"rank": "1", "fault": fault, "at": "5"})
+    results = run_job([case], 2, tmp_path, WORKER, fault={"rank": "1", "fault": fault, "at": "5"})
     for r, rank_results in enumerate(results):
         got = rank_results[0]
         assert got.get("error") == "ShardedRankingError", got
@@ -345,7 +119,9 @@ def test_a_selector_lost_mid_ranking_fails_every_rank(tmp_path, fault):
 
 def test_a_rank_that_dies_mid_ranking_fails_the_others(tmp_path):
     case = without_union(generic_case(41, [30, 30, 20], "amf", batch_size=6))
-    results = run_job([case], 3, tmp_path, fault={"rank": "2", "fault": "exit", "at": "5"}, timeout=15)
+    results = run_job(
+        [case], 3, tmp_path, WORKER, fault={"rank": "2", "fault": "exit", "at": "5"}, timeout=15
+    )
     assert results[2] is None
     for r in (0, 1):
         got = results[r][0]

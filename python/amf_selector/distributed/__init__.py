@@ -52,7 +52,7 @@ __all__ = [
 
 
 def _collectives(group: Any, timeout: float | None) -> Collectives:
-    """A :class:`Collectives` for ``group``: one given as such, else a torch process group."""
+    """Return a :class:`Collectives` for ``group`` (one given as such, else a torch group)."""
     if group is not None and hasattr(group, "all_gather") and hasattr(group, "all_reduce"):
         return group  # type: ignore[no-any-return]
     return TorchCollectives(group, timeout=timeout)
@@ -209,8 +209,7 @@ def rank_pool(
     timeout: float | None = None,
     stats: dict[str, Any] | None = None,
 ) -> Ranking:
-    """Rank tasks from a pool whose trajectories are spread over the ranks; call it on every
-    rank of ``group``.
+    """Rank tasks from a pool spread over the ranks; call it on every rank of ``group``.
 
     The keywords are those of :meth:`amf_selector.Client.rank_pool`. ``pool_embeddings``,
     ``pool_traj``, ``traj_task`` and ``traj_loglik`` describe this rank's trajectories only

@@ -1,5 +1,7 @@
-"""The conversation of one rank with its selector during a sharded ranking, and the rounds of
-collectives between the ranks that carry it (framework-independent).
+"""One rank's side of a sharded ranking: its selector's steps and the collectives between ranks.
+
+The conversation of one rank with its selector, and the rounds of collectives between the ranks
+that carry it, framework-independent.
 
 Every rank runs the same sequence of rounds. A round starts with an all-gather of a small
 header of every rank (status, step, how much it contributes to each reduction), so that every
@@ -87,7 +89,7 @@ class Stats:
     round_bytes: list[int] = field(default_factory=list)
 
     def as_dict(self) -> dict[str, Any]:
-        """The numbers as a plain dict."""
+        """Return the numbers as a plain dict."""
         return {
             "rounds": self.rounds,
             "total": self.total,
@@ -101,7 +103,7 @@ class Stats:
 
 
 def digest(*parts: Any) -> int:
-    """A 63-bit digest of arrays (dtype, shape and bytes) and scalars, the same on every rank."""
+    """Return a 63-bit digest of arrays (dtype, shape, bytes) and scalars, equal on every rank."""
     h = hashlib.blake2b(digest_size=8)
     for part in parts:
         if part is None:
@@ -169,7 +171,9 @@ class _Rounds:
         messages = self.gather(_message_array(error or ""))
         failures = {r: _message_of(messages[r]) for r in failed}
         detail = "; ".join(f"rank {r}: {failures[r]}" for r in failed)
-        raise ShardedRankingError(f"{self.what} failed on {len(failed)} rank(s): {detail}", failures)
+        raise ShardedRankingError(
+            f"{self.what} failed on {len(failed)} rank(s): {detail}", failures
+        )
 
     def variable(self, array: np.ndarray, lengths: np.ndarray, width: int) -> list[np.ndarray]:
         """Gather arrays of unequal first dimension (``lengths`` per rank): pad, gather, trim."""
@@ -214,8 +218,10 @@ def agree(
     fingerprint: Mapping[str, int] | None,
     error: str | None,
 ) -> None:
-    """The first round: every rank's inputs could be encoded, and the fields every rank must
-    share agree (compared by digest); otherwise raise on every rank."""
+    """Run the first round: check that every rank could encode its inputs and that they agree.
+
+    The fields every rank must share are compared by digest; otherwise every rank raises.
+    """
     names = sorted(fingerprint or {})
     status = _FAILED if fingerprint is None else _OK
     header = np.zeros(_HEADER, dtype=np.int64)
@@ -319,9 +325,10 @@ def run(
                 assert isinstance(result, Ranking)
                 break
             if len(statuses) != 1 or len({tuple(h[1:4]) for h in headers.tolist()}) != 1:
+                steps = headers[:, :4].tolist()
                 raise ShardedRankingError(
-                    f"{what}: the ranks are at different steps (headers {headers[:, :4].tolist()}); "
-                    "every rank must call this function with the same group, in the same order"
+                    f"{what}: the ranks are at different steps (headers {steps}); every rank "
+                    "must call this function with the same group, in the same order"
                 )
             assert isinstance(result, enc.ShardProgress)
             progress = result
@@ -341,8 +348,10 @@ def run(
             row_counts, widths = headers[:, 5], headers[:, 6]
             if widths.any():
                 width = int(widths.max())
-                rows = progress.rows.reshape(-1, width) if progress.rows.size else np.zeros(
-                    (0, width), dtype=np.float32
+                rows = (
+                    progress.rows.reshape(-1, width)
+                    if progress.rows.size
+                    else np.zeros((0, width), dtype=np.float32)
                 )
                 parts = rounds.variable(rows, row_counts, width)
                 step_arrays["gathered_rows"] = np.concatenate(parts)

@@ -60,14 +60,14 @@ class TorchCollectives:
         return self._torch.from_numpy(np.array(array, copy=True, order="C")).to(self.device)
 
     def all_gather(self, array: np.ndarray) -> np.ndarray:
-        """Every rank's ``array``, stacked in rank order."""
+        """Return every rank's ``array``, stacked in rank order."""
         tensor = self._tensor(array)
         out = [self._torch.empty_like(tensor) for _ in range(self.size)]
         self._wait(self._dist.all_gather(out, tensor, group=self.group, async_op=True))
         return np.stack([t.cpu().numpy() for t in out])
 
     def all_reduce(self, array: np.ndarray, op: str) -> np.ndarray:
-        """The elementwise sum or maximum of every rank's ``array``."""
+        """Return the elementwise sum or maximum of every rank's ``array``."""
         ops = {"sum": self._dist.ReduceOp.SUM, "max": self._dist.ReduceOp.MAX}
         tensor = self._tensor(np.asarray(array, dtype=np.float64))
         self._wait(self._dist.all_reduce(tensor, op=ops[op], group=self.group, async_op=True))

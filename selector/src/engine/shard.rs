@@ -158,9 +158,11 @@ impl ShardEngine {
         let totals = reduced.ranking_totals(req)?;
         let tuning = opts.tuning();
         let p = Problem::for_shard(req, opts, &tuning, &totals)?;
-        let mut profile = Profile::default();
-        profile.space = Some(p.space);
-        profile.precision = Some(p.precision);
+        let mut profile = Profile {
+            space: Some(p.space),
+            precision: Some(p.precision),
+            ..Profile::default()
+        };
         let objective = req.params.objective;
         let want_variances = req.target_tasks.is_some();
         let post = conditioned_posterior(&p, None, &mut profile)?;

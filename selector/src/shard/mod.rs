@@ -18,6 +18,7 @@ mod pool;
 mod tests;
 
 use std::collections::HashSet;
+use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::time::Instant;
 
 use amf_bridge::error::WireError;
@@ -81,7 +82,7 @@ pub struct ShardRanking {
 
 enum Body {
     /// A `rank` body: the engine, from the second step on.
-    Generic(Option<ShardEngine>),
+    Generic(Option<Box<ShardEngine>>),
     Pool(Box<PoolShard>),
 }
 
@@ -89,7 +90,7 @@ impl ShardRanking {
     /// Bytes it holds between steps (the opening request's shared memory not counted).
     fn bytes(&self) -> usize {
         match &self.body {
-            Body::Generic(engine) => engine.as_ref().map_or(0, ShardEngine::bytes),
+            Body::Generic(engine) => engine.as_ref().map_or(0, |e| e.bytes()),
             Body::Pool(pool) => pool.bytes(),
         }
     }
@@ -323,7 +324,15 @@ fn step(
             ),
         ));
     }
-    let outcome = advance(ranking, &view, config);
+    // A panic inside a step leaves the ranking's state unknown: it ends like a failed step.
+    let outcome = catch_unwind(AssertUnwindSafe(|| advance(ranking, &view, config)))
+        .unwrap_or_else(|_| {
+            Err(WireError::new(
+                ErrorCode::Internal,
+                FieldId::ShardStep,
+                "internal error in this step of the sharded ranking (the selector keeps serving)",
+            ))
+        });
     let outcome = match outcome {
         Ok(StepReply::Progress(progress)) => {
             ranking.next_step = progress.next_step;
@@ -391,7 +400,7 @@ fn advance(
                     let (prepared, partial) =
                         ShardEngine::prepare(&req, &config.engine, &totals, first_shard)
                             .map_err(error)?;
-                    *engine = Some(prepared);
+                    *engine = Some(Box::new(prepared));
                     Ok(StepReply::Progress(ShardProgress {
                         next_step: step + 1,
                         sum: partial,

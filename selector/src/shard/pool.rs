@@ -336,8 +336,9 @@ impl PoolShard {
             n_tasks,
             "the softmax normaliser of each task",
         )?;
-        if let Some(c) = view.sum.iter().position(|&z| !(z >= 1.0)) {
-            // The largest term of each normaliser is exp(0) = 1 on the shard that holds it.
+        // The largest term of each normaliser is exp(0) = 1 on the shard that holds it (and
+        // the sums are finite: validated).
+        if let Some(c) = view.sum.iter().position(|&z| z < 1.0) {
             return Err(invalid(
                 FieldId::ReducedSum,
                 format!("the softmax normaliser of task {c} is {}, below 1: the shards reduced different steps", view.sum[c]),
