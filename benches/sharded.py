@@ -91,7 +91,11 @@ def rank_main(args: argparse.Namespace) -> None:
     import amf_selector
     from amf_selector import distributed
 
-    dist.init_process_group("gloo", timeout=datetime.timedelta(seconds=600))
+    if args.backend == "nccl":
+        import torch
+
+        torch.cuda.set_device(int(os.environ["RANK"]) % torch.cuda.device_count())
+    dist.init_process_group(args.backend, timeout=datetime.timedelta(seconds=600))
     rank, size = dist.get_rank(), dist.get_world_size()
     w = WORKLOADS[args.workload]
     arrays = workload_arrays(w)
@@ -271,6 +275,7 @@ def parent_main(args: argparse.Namespace) -> None:
         "ranks": p,
         "threads_per_rank": t,
         "pinned": pin,
+        "backend": args.backend,
         "workload": dict(w, name=args.workload, batch_size=args.batch, precision=args.precision),
         "single_seconds": single,
         "sharded_seconds": sharded,
@@ -338,6 +343,12 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--latency-steps", type=int, default=50)
     parser.add_argument("--pin", action="store_true", help="give each selector its own cores")
+    parser.add_argument(
+        "--backend",
+        choices=["gloo", "nccl"],
+        default="gloo",
+        help="torch.distributed backend (nccl: one GPU per rank, the reductions on the GPUs)",
+    )
     parser.add_argument("--role", default="parent", help=argparse.SUPPRESS)
     parser.add_argument("--out-file", help=argparse.SUPPRESS)
     args = parser.parse_args()
