@@ -17,3 +17,4 @@ pub mod registry;
 pub mod serve;
 pub mod session;
 pub mod shard;
+pub mod spin;

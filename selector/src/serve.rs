@@ -1,6 +1,6 @@
-//! The long-lived service: blocks in an iceoryx2 WaitSet, answers every request, cleans up after
-//! crashed clients, and shuts down cleanly on SIGINT/SIGTERM (dropping the ports removes the
-//! shared-memory files).
+//! The long-lived service: blocks in an iceoryx2 WaitSet, answers every request (polling briefly
+//! for the next one after each answer, `[service] spin_us`), cleans up after crashed clients, and
+//! shuts down cleanly on SIGINT/SIGTERM (dropping the ports removes the shared-memory files).
 
 use std::io::Write;
 use std::path::Path;
@@ -127,7 +127,8 @@ pub fn serve(config: &Config) -> Result<(), ServeError> {
         .attach_interval(Duration::from_millis(service.cleanup_interval_ms))
         .map_err(|e| ServeError::Iceoryx(format!("cannot attach interval: {e:?}")))?;
 
-    tracing::info!(instance = %service.instance, service = %ports.names.rank, threads = config.engine.threads, "serving");
+    let mut spin = service.spin_window();
+    tracing::info!(instance = %service.instance, service = %ports.names.rank, threads = config.engine.threads, spin_us = service.spin_us, "serving");
     println!("ready instance={}", service.instance);
     let _ = std::io::stdout().flush();
 
@@ -140,17 +141,32 @@ pub fn serve(config: &Config) -> Result<(), ServeError> {
         if terminate.load(Ordering::Relaxed) {
             return CallbackProgression::Stop;
         }
+        let mut served = 0;
         if id.has_event_from(&requests) {
             // Drain the listener or the WaitSet fires again at once.
             let _ = ports.request_ready.try_wait(|_| {});
-            answered += serve_pending(&ports, &handler, &service.shm_dir, &mut state);
+            served = serve_pending(&ports, &handler, &service.shm_dir, &mut state);
         } else if id.has_event_from(&cleanup_tick) {
             log_cleanup(node.try_cleanup_dead_nodes());
             // A notification lost to a crashed client must not strand a request.
-            answered += serve_pending(&ports, &handler, &service.shm_dir, &mut state);
+            served = serve_pending(&ports, &handler, &service.shm_dir, &mut state);
             // After the clean-up a killed client's port is gone from the service: its
             // sessions and sharded rankings go with it, within one interval of its death.
             sweep_owners(&ports, &mut state);
+        }
+        if served > 0 {
+            // The client that was just answered is likely to ask again soon: stay awake.
+            served += spin.run(
+                &terminate,
+                || serve_pending(&ports, &handler, &service.shm_dir, &mut state),
+                || {
+                    let _ = ports.request_ready.try_wait(|_| {});
+                },
+            );
+        }
+        answered += served;
+        if terminate.load(Ordering::Relaxed) {
+            return CallbackProgression::Stop;
         }
         CallbackProgression::Continue
     };
