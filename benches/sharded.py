@@ -179,9 +179,11 @@ def start_selector(
     config = scratch / f"{instance}.toml"
     config.write_text(f"[engine]\nthreads = {threads}\n")
     cmd = [str(binary), "serve", "--instance", instance, "--config", str(config)]
-    if cores:
-        cmd = ["taskset", "-c", ",".join(map(str, cores)), *cmd]
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    # Pinned with sched_setaffinity in the child (no taskset needed on the machine).
+    pin = None if not cores else (lambda: os.sched_setaffinity(0, cores))
+    proc = subprocess.Popen(
+        cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True, preexec_fn=pin
+    )
     assert proc.stdout is not None
     line = proc.stdout.readline()
     if not line.startswith("ready"):
