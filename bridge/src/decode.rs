@@ -161,6 +161,7 @@ pub struct SessionOpenView<'a> {
     pub noise_var: f64,
     /// σ_p² (> 0; the header's 0 selects the configured default).
     pub prior_var: f64,
+    /// How κ is fixed for the session's life.
     pub kappa: KappaSource<'a>,
 }
 
@@ -463,7 +464,7 @@ pub(crate) fn open_request<'a>(
 }
 
 /// Checks `header` and `payload` of a `pool` request completely and returns typed views into
-/// `payload` (DESIGN.md §3, "Pool request").
+/// `payload` (docs/design.md#pool-request).
 pub fn decode_pool_request<'a>(
     header: &'a RequestHeader,
     payload: &'a [u8],
@@ -564,7 +565,7 @@ pub(crate) fn pool_body<'a>(
 }
 
 /// Checks `header` and `payload` of a `gp` request completely and returns typed views into
-/// `payload` (DESIGN.md §3, "GP request").
+/// `payload` (docs/design.md#gp-request).
 pub fn decode_gp_request<'a>(
     header: &'a RequestHeader,
     payload: &'a [u8],

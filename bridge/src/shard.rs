@@ -86,7 +86,9 @@ pub struct ShardIndex {
 /// A validated `shard_open` request: a `rank` body whose `targets` may have no rows.
 #[derive(Debug, Clone, Copy)]
 pub struct ShardOpenView<'a> {
+    /// The `rank` body, with this shard's targets.
     pub request: RankRequestView<'a>,
+    /// Which shard this is, of how many.
     pub shard: ShardIndex,
 }
 
@@ -94,7 +96,9 @@ pub struct ShardOpenView<'a> {
 /// trajectories.
 #[derive(Debug, Clone, Copy)]
 pub struct ShardPoolOpenView<'a> {
+    /// The `pool` body, with this shard's trajectories.
     pub request: PoolRequestView<'a>,
+    /// Which shard this is, of how many.
     pub shard: ShardIndex,
 }
 
@@ -158,6 +162,7 @@ fn shard_index(table: &SectionTable<'_>) -> Result<ShardIndex, WireError> {
 /// What every shard gave to one gather, concatenated in shard order.
 #[derive(Debug, Clone, Copy)]
 pub struct Gathered<'a, T> {
+    /// Every shard's elements, concatenated in shard order.
     pub data: &'a [T],
     /// Elements (for rows: rows) each shard gave, in shard order; they sum to the data's.
     pub counts: &'a [u32],
@@ -186,10 +191,15 @@ impl<'a, T> Gathered<'a, T> {
 /// answer's partials (absent ones are empty).
 #[derive(Debug, Clone, Copy)]
 pub struct ShardStepView<'a> {
+    /// The ranking it continues (header `ranking_id`).
     pub ranking_id: u64,
+    /// The step it answers (`shard_step`): the one the previous answer named.
     pub step: u32,
+    /// `reduced_sum`: the SUM over shards of their `partial_sum`.
     pub sum: &'a [f64],
+    /// `reduced_max`: the MAX over shards of their `partial_max`.
     pub max: &'a [f64],
+    /// `gathered_values` with their per-shard counts.
     pub values: Option<Gathered<'a, f64>>,
     /// Gathered rows (`width` is their d).
     pub rows: Option<Gathered<'a, f32>>,
@@ -331,6 +341,7 @@ fn counts_of<'a>(s: &Section<'a>, total: u64, of: &str) -> Result<&'a [u32], Wir
 /// next and what this shard contributes to its reductions.
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct ShardProgress {
+    /// The step the next `shard_step` must answer (`shard_next_step`).
     pub next_step: u32,
     /// Added over the shards into the next step's `reduced_sum`.
     pub sum: Vec<f64>,
@@ -340,6 +351,7 @@ pub struct ShardProgress {
     pub values: Vec<f64>,
     /// Rows of `row_width` floats gathered into the next step's `gathered_rows`.
     pub rows: Vec<f32>,
+    /// Floats per row of `rows` (d; 0 without rows).
     pub row_width: usize,
 }
 
@@ -443,12 +455,15 @@ pub fn gathered_matrix<'a>(rows: &Gathered<'a, f32>) -> MatrixView<'a, f32> {
 /// The reductions over every shard of one step's partials: what a `shard_step` carries.
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct Reductions {
+    /// The SUM over shards of their `partial_sum`.
     pub sum: Vec<f64>,
+    /// The MAX over shards of their `partial_max`.
     pub max: Vec<f64>,
     /// Every shard's `partial_values`, concatenated in shard order, and how many each gave.
     pub values: Option<(Vec<f64>, Vec<u32>)>,
     /// Every shard's `partial_rows` (of `row_width` floats), and how many rows each gave.
     pub rows: Option<(Vec<f32>, Vec<u32>)>,
+    /// Floats per gathered row (d; 0 without rows).
     pub row_width: usize,
 }
 

@@ -39,6 +39,7 @@ pub struct SectionEntry {
     pub dtype: u32,
     /// Number of dimensions used in `shape` (0 = scalar, up to [`MAX_NDIM`]).
     pub ndim: u32,
+    /// Zero (keeps `shape` 8-byte aligned).
     pub reserved: u32,
     /// Extent of each dimension; unused dimensions are 0.
     pub shape: [u64; MAX_NDIM],
@@ -104,7 +105,9 @@ pub struct RequestHeader {
     /// `session_rank`, `shard_open`, `shard_pool_open`): 0 lets the selector choose (f32 for
     /// large requests), 1 is f32, 2 is f64 (scores to ~1e-12 instead of ~1e-5 relative).
     pub precision: u32,
+    /// Zero (keeps `sections` 8-byte aligned).
     pub reserved: u32,
+    /// Where each named array lies in the payload (`n_sections` used).
     pub sections: [SectionEntry; MAX_SECTIONS],
 }
 
@@ -143,19 +146,25 @@ pub struct ResponseHeader {
     pub ranking_id: u64,
     /// UTF-8 error message, NUL padded.
     pub message: [u8; MESSAGE_CAPACITY],
+    /// Where each named array lies in the payload (`n_sections` used).
     pub sections: [SectionEntry; MAX_SECTIONS],
 }
 
 /// Element type of a section.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum DType {
+    /// 32-bit float.
     F32,
+    /// 32-bit unsigned integer.
     U32,
+    /// 64-bit float.
     F64,
 }
 
 impl DType {
+    /// Every dtype.
     pub const ALL: [DType; 3] = [DType::F32, DType::U32, DType::F64];
+    /// The wire code (`SectionEntry::dtype`).
     pub fn code(self) -> u32 {
         match self {
             DType::F32 => 1,
@@ -163,15 +172,18 @@ impl DType {
             DType::F64 => 3,
         }
     }
+    /// The dtype with wire code `code`, if any.
     pub fn from_code(code: u32) -> Option<Self> {
         Self::ALL.into_iter().find(|d| d.code() == code)
     }
+    /// Bytes per element.
     pub fn size(self) -> u64 {
         match self {
             DType::F32 | DType::U32 => 4,
             DType::F64 => 8,
         }
     }
+    /// The name used in errors and the wire-layout export.
     pub fn name(self) -> &'static str {
         match self {
             DType::F32 => "f32",
@@ -184,16 +196,17 @@ impl DType {
 /// What a request asks for.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum RequestKind {
-    /// The generic request of DESIGN.md §3.
+    /// The generic request (docs/design.md#the-rank-request).
     Rank,
     /// Checks the envelope and the section table, does no math and answers with an empty
     /// success: a health check, and the probe of the transport benchmark.
     Ping,
-    /// The pool request of DESIGN.md §3: embeddings of a pool of trajectories re-paired with
-    /// every task; the selector computes the importance weights and reduces it to a `rank`.
+    /// The pool request (docs/design.md#pool-request): embeddings of a pool of trajectories
+    /// re-paired with every task; the selector computes the importance weights and reduces it
+    /// to a `rank`.
     Pool,
-    /// The GP request of DESIGN.md §3: raw pool states and task features with an explicit
-    /// product kernel (AMF-GP).
+    /// The GP request (docs/design.md#gp-request): raw pool states and task features with an
+    /// explicit product kernel (AMF-GP).
     Gp,
     /// Opens a stateful session: `conditioning` rows (possibly `[0, d]`, which fixes d),
     /// `noise_var`, `prior_var` and the kernel normaliser κ, fixed for the session's life
@@ -225,6 +238,7 @@ pub enum RequestKind {
 }
 
 impl RequestKind {
+    /// Every kind.
     pub const ALL: [RequestKind; 12] = [
         RequestKind::Rank,
         RequestKind::Ping,
@@ -239,6 +253,7 @@ impl RequestKind {
         RequestKind::ShardStep,
         RequestKind::ShardClose,
     ];
+    /// The wire code (header field `kind`).
     pub fn code(self) -> u32 {
         match self {
             RequestKind::Rank => 1,
@@ -255,9 +270,11 @@ impl RequestKind {
             RequestKind::ShardClose => 12,
         }
     }
+    /// The kind with wire code `code`, if any.
     pub fn from_code(code: u32) -> Option<Self> {
         Self::ALL.into_iter().find(|k| k.code() == code)
     }
+    /// The lowercase name used in npz files (`kind`) and errors.
     pub fn name(self) -> &'static str {
         match self {
             RequestKind::Rank => "rank",
@@ -294,6 +311,7 @@ impl RequestKind {
                 | RequestKind::ShardClose
         )
     }
+    /// The kind called `name`, if any.
     pub fn from_name(name: &str) -> Option<Self> {
         Self::ALL.into_iter().find(|k| k.name() == name)
     }
@@ -301,18 +319,22 @@ impl RequestKind {
 
 macro_rules! field_ids {
     ($($variant:ident = $code:literal, $name:literal;)*) => {
-        /// The named arrays and parameters of the wire contract (DESIGN.md §3).
+        /// The named arrays and parameters of the wire contract (docs/design.md#3-wire-contract).
         #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
-        pub enum FieldId { $($variant,)* }
+        pub enum FieldId { $(#[doc = concat!("`", $name, "`.")] $variant,)* }
 
         impl FieldId {
+            /// Every field.
             pub const ALL: &'static [FieldId] = &[$(FieldId::$variant,)*];
+            /// The wire code (`SectionEntry::field`, `ResponseHeader::error_field`).
             pub fn code(self) -> u32 { match self { $(FieldId::$variant => $code,)* } }
+            /// The field with wire code `code`, if any.
             pub fn from_code(code: u32) -> Option<Self> {
                 match code { $($code => Some(FieldId::$variant),)* _ => None }
             }
             /// The field's name: npz key, Python keyword and JSON name.
             pub fn name(self) -> &'static str { match self { $(FieldId::$variant => $name,)* } }
+            /// The field called `name`, if any.
             pub fn from_name(name: &str) -> Option<Self> {
                 match name { $($name => Some(FieldId::$variant),)* _ => None }
             }
@@ -404,12 +426,17 @@ macro_rules! error_codes {
         pub enum ErrorCode { $(#[doc = $doc] $variant,)* }
 
         impl ErrorCode {
+            /// Every code.
             pub const ALL: &'static [ErrorCode] = &[$(ErrorCode::$variant,)*];
+            /// The wire code (`ResponseHeader::status`).
             pub fn code(self) -> u32 { match self { $(ErrorCode::$variant => $code,)* } }
+            /// The error code with wire code `code`, if any.
             pub fn from_code(code: u32) -> Option<Self> {
                 match code { $($code => Some(ErrorCode::$variant),)* _ => None }
             }
+            /// The lowercase name used in errors and by the Python client.
             pub fn name(self) -> &'static str { match self { $(ErrorCode::$variant => $name,)* } }
+            /// What the code means, in one sentence.
             pub fn description(self) -> &'static str { match self { $(ErrorCode::$variant => $doc,)* } }
         }
     };

@@ -22,8 +22,11 @@ use crate::{gp, pool, shard};
 /// What the handler needs to know about the selector's configuration.
 #[derive(Debug, Clone)]
 pub struct HandlerConfig {
+    /// Limits every request is checked against.
     pub limits: Limits,
+    /// ρ² and σ_p² for requests that leave them at 0.
     pub defaults: ParamDefaults,
+    /// Threads and the exact budget of the engine.
     pub engine: EngineOptions,
 }
 
@@ -192,13 +195,17 @@ pub fn answer(
 
 /// What the service keeps between requests: sessions and sharded rankings.
 pub struct ServiceState {
+    /// The open sessions.
     pub sessions: SessionStore,
+    /// The open sharded rankings.
     pub rankings: ShardStore,
 }
 
 /// A response, and whether the service must keep the request (it opened a sharded ranking).
 pub struct Reply {
+    /// The response header.
     pub header: ResponseHeader,
+    /// The response payload.
     pub words: Vec<u64>,
     /// `Some(id)`: the request opened sharded ranking `id`; after sending the answer, hand the
     /// request to [`ShardStore::attach`] (its shared memory holds the shard's rows).

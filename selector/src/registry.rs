@@ -57,6 +57,7 @@ pub enum Ended {
 pub struct Entry<T> {
     /// `UniqueClientId::value()` of the client port that made it.
     pub owner: u128,
+    /// What the entry holds.
     pub value: T,
     last_used: Instant,
 }
@@ -96,10 +97,12 @@ impl<T> Registry<T> {
         }
     }
 
+    /// Number of live entries.
     pub fn len(&self) -> usize {
         self.entries.len()
     }
 
+    /// Whether no entry is live.
     pub fn is_empty(&self) -> bool {
         self.entries.is_empty()
     }

@@ -65,10 +65,12 @@ impl SessionStore {
         }
     }
 
+    /// Sessions open now.
     pub fn len(&self) -> usize {
         self.sessions.len()
     }
 
+    /// Whether no session is open.
     pub fn is_empty(&self) -> bool {
         self.sessions.is_empty()
     }

@@ -43,8 +43,11 @@ use super::scores;
 /// without `target_weights` weighs 1).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct TargetTotals {
+    /// Σ‖φ_a‖² over the shard's rows (0 without `normalize`).
     pub squared_norms: f64,
+    /// Number of the shard's target rows.
     pub rows: f64,
+    /// Σ ω_a over the shard's rows.
     pub weights: f64,
 }
 

@@ -50,13 +50,17 @@ const NAMES: Names = Names {
 /// service the iceoryx2 request itself (its shared memory stays mapped and is not given back
 /// to the client), in tests an owned copy.
 pub trait HeldRequest {
+    /// The request header.
     fn header(&self) -> &RequestHeader;
+    /// The request payload (the shard's arrays).
     fn payload(&self) -> &[u8];
 }
 
 /// An owned request (tests, tools).
 pub struct OwnedRequest {
+    /// The request header.
     pub header: RequestHeader,
+    /// The request payload.
     pub words: Vec<u64>,
 }
 
@@ -109,6 +113,7 @@ pub struct ShardStore {
 }
 
 impl ShardStore {
+    /// An empty store held to `limits`.
     pub fn new(limits: ShardLimits) -> Self {
         Self::with_epoch(limits, fresh_epoch())
     }
@@ -121,10 +126,12 @@ impl ShardStore {
         }
     }
 
+    /// Number of open rankings.
     pub fn len(&self) -> usize {
         self.rankings.len()
     }
 
+    /// Whether no ranking is open.
     pub fn is_empty(&self) -> bool {
         self.rankings.is_empty()
     }
