@@ -205,9 +205,9 @@ pub struct ShardStepView<'a> {
     pub rows: Option<Gathered<'a, f32>>,
 }
 
-/// Checks a `shard_step` request: `shard_step` u32[1]; optional `reduced_sum`,
+/// Checks a `shard_step` request: `shard_step` `u32[1]`; optional `reduced_sum`,
 /// `reduced_max`, `gathered_values` f64 vectors (finite), each gather with its counts (which
-/// must add up to its length); optional `gathered_rows` f32[rows, d] (finite) with
+/// must add up to its length); optional `gathered_rows` `f32[rows, d]` (finite) with
 /// `gathered_row_counts`. Whether the lengths fit the ranking's step is the selector's to check.
 pub fn decode_shard_step<'a>(
     header: &'a RequestHeader,

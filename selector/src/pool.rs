@@ -91,7 +91,7 @@ pub fn importance_weights(
     }
 }
 
-/// log w_i(c) = τ·(traj_loglik[i, c] − traj_loglik[i, traj_task[i]]), before normalisation.
+/// `log w_i(c) = τ·(traj_loglik[i, c] − traj_loglik[i, traj_task[i]])`, before normalisation.
 pub fn log_weight(pool: &TrajectoryPool<'_>, i: usize, c: usize, temperature: f64) -> f64 {
     let row = pool.traj_loglik.row(i);
     let own = f64::from(row[pool.traj_task[i] as usize]);
