@@ -195,10 +195,20 @@ def request_plan(
     *,
     session_id: int = 0,
     kappa: float = 0.0,
+    ranking_id: int = 0,
 ) -> RequestPlan:
     """Build the plan of a request (uncached; see :class:`RequestPlans`)."""
     header = RequestHeader()
-    enc.write_header(header, payload.layout, params, 0, kind, session_id=session_id, kappa=kappa)
+    enc.write_header(
+        header,
+        payload.layout,
+        params,
+        0,
+        kind,
+        session_id=session_id,
+        kappa=kappa,
+        ranking_id=ranking_id,
+    )
     return RequestPlan(payload, bytes(header))
 
 
@@ -243,13 +253,16 @@ class RequestPlans:
         *,
         session_id: int = 0,
         kappa: float = 0.0,
+        ranking_id: int = 0,
     ) -> RequestPlan:
         """Return the plan of a request of ``kind`` with arrays of ``shapes`` and ``params``."""
-        key = (kind, shapes, params, session_id, kappa)
+        key = (kind, shapes, params, session_id, kappa, ranking_id)
         plan = self._requests.get(key)
         if plan is None:
             payload = self.payload(kind, shapes)
-            plan = request_plan(payload, params, kind, session_id=session_id, kappa=kappa)
+            plan = request_plan(
+                payload, params, kind, session_id=session_id, kappa=kappa, ranking_id=ranking_id
+            )
             self._requests.put(key, plan)
         return plan
 
@@ -384,6 +397,24 @@ class ResponseReader:
             decode_seconds=decode_s,
             compute_seconds=compute_s,
             encode_seconds=encode_s,
+            request_id=request_id,
+            round_trip=round_trip,
+        )
+
+    def shard_answer(
+        self,
+        header_address: int,
+        payload_address: int,
+        available_bytes: int,
+        *,
+        request_id: int,
+        round_trip: float,
+    ) -> enc.ShardProgress | Ranking:
+        """Decode the answer to a step of a sharded ranking (not cached: a few per ranking)."""
+        return enc.decode_shard_answer(
+            ResponseHeader.from_address(header_address),
+            payload_address,
+            available_bytes,
             request_id=request_id,
             round_trip=round_trip,
         )

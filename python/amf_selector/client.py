@@ -53,9 +53,10 @@ DEFAULT_SPIN_US = 100.0
 #: Longest accepted ``spin_us`` (as the selector's ``service.spin_us``).
 MAX_SPIN_US = 10_000.0
 
-# Session answers without a ranking; PING answers with an empty success, every other kind
-# with a ranking.
+# Session answers without a ranking; PING answers with an empty success, the sharded kinds
+# with partial sums (see amf_selector.distributed), every other kind with a ranking.
 _SESSION_INFO_KINDS = frozenset({Kind.SESSION_OPEN, Kind.SESSION_APPEND, Kind.SESSION_CLOSE})
+_SHARD_KINDS = frozenset({Kind.SHARD_OPEN, Kind.SHARD_POOL_OPEN, Kind.SHARD_STEP, Kind.SHARD_CLOSE})
 _PING_PARAMS = _plans.params(n_tasks=0)
 _WAIT_SLICE_DURATION = iox2.Duration.from_secs_f64(_WAIT_SLICE)
 
@@ -431,7 +432,12 @@ class Client:
         if kind is Kind.PING:
             return self._reader.ack(header_address, request_id=request_id, round_trip=round_trip)
         available = int(response.header.number_of_elements) * PAYLOAD_WORD_BYTES
-        decode = self._reader.session_info if kind in _SESSION_INFO_KINDS else self._reader.ranking
+        if kind in _SESSION_INFO_KINDS:
+            decode = self._reader.session_info
+        elif kind in _SHARD_KINDS:
+            decode = self._reader.shard_answer
+        else:
+            decode = self._reader.ranking
         return decode(
             header_address,
             response.payload_ptr,
@@ -514,6 +520,7 @@ class Client:
         seed: int = 0,
         n_tasks: int | None = None,
         embedding_space: EmbeddingSpace | None = None,
+        precision: str | None = None,
     ) -> Ranking:
         """Rank tasks by how much a demonstration of each would help.
 
@@ -561,6 +568,10 @@ class Client:
             The space of the rows (``embedder.space``; :func:`amf_selector.space.common_space`
             of several embedders): its width is checked against the rows' and it is echoed
             in the answer (``Ranking.embedding_space``).
+        precision : {"f32", "f64"}, optional
+            Precision of the N*R*d cross products; ``None`` (default) lets the selector choose
+            (f32 for large requests: scores to ~1e-5 relative; f64: to rounding, about twice
+            the time of that phase).
 
         Returns
         -------
@@ -604,6 +615,7 @@ class Client:
             batch_size=batch_size,
             seed=seed,
             n_tasks=enc.default_n_tasks(arrays) if n_tasks is None else n_tasks,
+            precision=precision,
         )
         _check_space(embedding_space, arrays["targets"].shape[-1])
         return _with_space(self._request(arrays, params, Kind.RANK), embedding_space)
@@ -616,10 +628,13 @@ class Client:
         *,
         session_id: int = 0,
         kappa: float = 0.0,
+        ranking_id: int = 0,
     ) -> Any:
         """Lay out checked arrays, copy them into a loan, send and decode the answer."""
         shapes = tuple([(name, array.shape) for name, array in arrays.items()])
-        plan = self._plans.request(kind, shapes, params, session_id=session_id, kappa=kappa)
+        plan = self._plans.request(
+            kind, shapes, params, session_id=session_id, kappa=kappa, ranking_id=ranking_id
+        )
         with self._lock:
             self._check_open()
             uninit, address = self._loan(plan.payload)
@@ -737,6 +752,7 @@ class Client:
         temperature: float = 1.0,
         max_proxies: int = 0,
         embedding_space: EmbeddingSpace | None = None,
+        precision: str | None = None,
     ) -> Ranking:
         """Rank tasks from a pool of trajectories; the selector computes the importance weights.
 
@@ -779,6 +795,8 @@ class Client:
             0 (default) keeps all.
         embedding_space : EmbeddingSpace, optional
             As in :meth:`rank` (checked against ``pool_embeddings``' width).
+        precision : {"f32", "f64"}, optional
+            As in :meth:`rank`.
 
         Returns
         -------
@@ -818,6 +836,7 @@ class Client:
             n_tasks=n_tasks,
             temperature=temperature,
             max_proxies=max_proxies,
+            precision=precision,
         )
         _check_space(embedding_space, arrays["pool_embeddings"].shape[-1])
         return _with_space(self._request(arrays, params, Kind.POOL), embedding_space)

@@ -27,6 +27,8 @@ pub mod npz;
 #[allow(missing_docs)]
 pub mod offline;
 pub mod pool;
+pub mod registry;
 pub mod serve;
 pub mod session;
+pub mod shard;
 pub mod spin;

@@ -83,6 +83,7 @@ def test_no_unmirrored_struct(layout):
         ("cross_precisions", wire.CrossPrecision),
         ("device_fallbacks", wire.DeviceFallback),
         ("kernels", wire.Kernel),
+        ("precisions", wire.Precision),
     ],
 )
 def test_code_table_matches_rust(layout, key, enum):
@@ -118,6 +119,7 @@ def test_constants_match_rust(layout):
         "cross_precisions",
         "device_fallbacks",
         "kernels",
+        "precisions",
         "services",
     }
     assert set(layout) == known, f"unmirrored layout keys: {set(layout) - known}"

@@ -50,7 +50,10 @@
 //! 7. Where the dense products run:
 //!    - `backend`: the CPU or a GPU (`backend::gpu`, through the audited `crate::cuda`
 //!      boundary), and the fallback between them.
-//! 8. Hooks: `bench`, hidden entry points for the criterion micro-benchmarks (not a stable
+//! 8. Sharded rankings:
+//!    - `shard`: one shard of a sharded ranking, stepped by reductions over every shard (on
+//!      the CPU; it reports so through `backend`).
+//! 9. Hooks: `bench`, hidden entry points for the criterion micro-benchmarks (not a stable
 //!    API; it may import any layer).
 
 pub mod backend;
@@ -74,10 +77,11 @@ mod plan;
 mod posterior;
 mod problem;
 mod profile;
-mod rng;
+pub(crate) mod rng;
 mod sampling;
 mod scores;
 mod session;
+mod shard;
 mod single;
 mod variances;
 
@@ -92,6 +96,7 @@ pub use plan::{Precision, Tuning};
 pub use posterior::Space;
 pub use profile::{PhaseStat, Phases, Profile, SamplingReport, TaskEstimate};
 pub use session::{kappa_of, SessionPosterior};
+pub use shard::{Advance, ShardEngine, TargetTotals};
 
 use posterior::Posterior;
 use problem::Problem;
