@@ -397,6 +397,7 @@ def test_built_rankings_are_the_dataclasses_their_constructors_make():
         device="cuda",
         cross_precision="tf32",
         device_fallback="none",
+        embedding_space=None,
     )
     fast, slow = built(Ranking, **ranking), Ranking(**ranking)
     assert type(fast) is Ranking and vars(fast) == vars(slow) and repr(fast) == repr(slow)
