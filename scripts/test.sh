@@ -13,9 +13,10 @@ echo "==> cargo clippy -D warnings"
 cargo clippy --release --workspace --all-targets --quiet -- -D warnings
 
 echo "==> cargo test (release)"
-# libnvrtc from .venv (python/requirements-dev.txt): the GPU kernels' compile test needs it; no GPU
+# libnvrtc from .venv (python/requirements-dev.txt), as an absolute path (cargo runs each test in
+# its package directory): the GPU kernels' compile test needs it; no GPU
 # is needed or used here (the GPU tests are scripts/gpu_test.sh, on a machine with one).
-nvrtc_lib=$(find .venv -type f -name 'libnvrtc.so.*' -printf '%h\n' 2>/dev/null | head -n 1)
+nvrtc_lib=$(find "$PWD/.venv" -type f -name 'libnvrtc.so.*' -printf '%h\n' 2>/dev/null | head -n 1)
 export LD_LIBRARY_PATH="${nvrtc_lib:+$nvrtc_lib:}${LD_LIBRARY_PATH:-}"
 cargo test --release --workspace
 echo "==> pytest"
