@@ -29,8 +29,11 @@ import pdoc.render
 import amf_selector
 
 names = ["amf_selector"]
-for info in pkgutil.iter_modules(amf_selector.__path__, "amf_selector."):
-    if info.name.rsplit(".", 1)[-1].startswith("_"):
+def left_out(name: str) -> None:
+    print(f"    {name}: left out (a dependency is not installed here)", file=sys.stderr)
+    names.append(f"!{name}")  # pdoc's exclusion pattern: it descends into everything else
+for info in pkgutil.walk_packages(amf_selector.__path__, "amf_selector.", onerror=left_out):
+    if any(part.startswith("_") for part in info.name.split(".")):
         continue
     try:
         importlib.import_module(info.name)
@@ -38,8 +41,7 @@ for info in pkgutil.iter_modules(amf_selector.__path__, "amf_selector."):
         if (err.name or "").split(".")[0] == "amf_selector":
             raise
         print(f"    {info.name}: left out ({err.name} is not installed here)", file=sys.stderr)
-        continue
-    names.append(info.name)
+        names.append(f"!{info.name}")
 pdoc.render.configure(docformat="numpy")
 pdoc.pdoc(*names, output_directory=Path("target/python-doc"))
 PY

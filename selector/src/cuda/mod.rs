@@ -9,7 +9,7 @@
 //!
 //! Rules kept here (every `unsafe` block says which one it relies on in a `// SAFETY:` note):
 //! * a cuBLAS/cuSOLVER call or kernel launch only after checking that every matrix it touches
-//!   (rows, columns, leading dimension) lies inside its buffer ([`check_extent`]);
+//!   (rows, columns, leading dimension) lies inside its buffer (`check_extent`);
 //! * one compute stream for all kernels and library calls, one copy stream for uploads,
 //!   ordered by explicit events (cudarc's automatic event tracking is off), and both streams
 //!   synchronised before any host memory a copy reads or writes goes out of scope;

@@ -1,11 +1,11 @@
 //! Where a ranking's dense products run: the CPU (faer, in the phase modules beside this one)
-//! or an NVIDIA GPU ([`gpu`]), chosen per ranking from [`GpuOptions`] and the request. Both
+//! or an NVIDIA GPU (`gpu`), chosen per ranking from [`GpuOptions`] and the request. Both
 //! compute the same quantities; the plan, the scores, the greedy loop and the answer are
 //! shared, and both are tested against the same independent f64 reference.
 //!
 //! `engine.device`:
 //! * `cpu` (default): CUDA is never loaded.
-//! * `cuda`: every ranking the GPU backend implements runs on the GPU ([`gpu::supports`]:
+//! * `cuda`: every ranking the GPU backend implements runs on the GPU (`gpu::supports`:
 //!   `amf`, per-target `vtl`, `uncertainty`, exact mode); the service refuses to start without
 //!   a usable GPU ([`init`]).
 //! * `auto`: the GPU when one initialised and the ranking's work reaches
