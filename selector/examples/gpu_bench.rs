@@ -20,45 +20,11 @@
 
 use std::time::Instant;
 
-use amf_selector::engine::bench::Data;
+use amf_selector::engine::bench::{load_average, Data, Shape, W1, W2};
 use amf_selector::engine::{
     backend, rank_profiled, Device, EngineOptions, GpuOptions, GpuPrecision, Profile, Tuning,
 };
 use serde_json::{json, Value};
-
-#[derive(Clone, Copy, Debug, serde::Serialize)]
-struct Shape {
-    name: &'static str,
-    tasks: usize,
-    targets: usize,
-    blocks: usize,
-    block_rows: usize,
-    dim: usize,
-    conditioning: usize,
-    batch: u32,
-}
-
-const W1: Shape = Shape {
-    name: "W1",
-    tasks: 10,
-    targets: 20_000,
-    blocks: 100,
-    block_rows: 50,
-    dim: 1024,
-    conditioning: 2000,
-    batch: 4,
-};
-
-const W2: Shape = Shape {
-    name: "W2",
-    tasks: 50,
-    targets: 100_000,
-    blocks: 500,
-    block_rows: 50,
-    dim: 2048,
-    conditioning: 10_000,
-    batch: 4,
-};
 
 struct Args {
     workloads: Vec<Shape>,
@@ -110,12 +76,6 @@ fn parse_args() -> Args {
         i += 2;
     }
     args
-}
-
-fn load_average() -> String {
-    std::fs::read_to_string("/proc/loadavg")
-        .map(|s| s.split_whitespace().take(3).collect::<Vec<_>>().join(" "))
-        .unwrap_or_default()
 }
 
 fn cpu_model() -> String {

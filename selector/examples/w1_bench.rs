@@ -23,6 +23,7 @@
 use std::time::Instant;
 
 use amf_bridge::view::{MatrixView, Objective, RankParams, RankRequestView};
+use amf_selector::engine::bench::{load_average, Shape, W1, W2};
 use amf_selector::engine::{rank_profiled, EngineOptions, Precision, Profile, Space, Tuning};
 use faer::linalg::matmul::matmul;
 use faer::{Accum, Mat, Par};
@@ -43,40 +44,6 @@ impl SplitMix {
         ((self.next() >> 11) as f64 / (1u64 << 53) as f64 - 0.5) as f32
     }
 }
-
-#[derive(Clone, Copy, Debug, serde::Serialize)]
-struct Shape {
-    name: &'static str,
-    tasks: usize,
-    targets: usize,
-    blocks: usize,
-    block_rows: usize,
-    dim: usize,
-    conditioning: usize,
-    batch: u32,
-}
-
-const W1: Shape = Shape {
-    name: "W1",
-    tasks: 10,
-    targets: 20_000,
-    blocks: 100,
-    block_rows: 50,
-    dim: 1024,
-    conditioning: 2000,
-    batch: 4,
-};
-
-const W2: Shape = Shape {
-    name: "W2",
-    tasks: 50,
-    targets: 100_000,
-    blocks: 500,
-    block_rows: 50,
-    dim: 2048,
-    conditioning: 10_000,
-    batch: 4,
-};
 
 /// An owned synthetic request.
 struct Request {
@@ -259,12 +226,6 @@ fn cpu_seconds() -> f64 {
 /// Resets VmHWM to the current resident set.
 fn reset_peak_rss() -> bool {
     std::fs::write("/proc/self/clear_refs", "5").is_ok()
-}
-
-fn load_average() -> String {
-    std::fs::read_to_string("/proc/loadavg")
-        .map(|s| s.split_whitespace().take(3).collect::<Vec<_>>().join(" "))
-        .unwrap_or_default()
 }
 
 struct Run {

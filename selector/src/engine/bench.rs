@@ -13,6 +13,60 @@ use super::posterior::Posterior;
 use super::problem::Problem;
 use super::variances;
 
+/// The shape of a benchmark workload: the README's W1 and W2 (`examples/w1_bench.rs`,
+/// `examples/gpu_bench.rs`).
+#[derive(Clone, Copy, Debug, serde::Serialize)]
+pub struct Shape {
+    /// The workload's name ("W1", "W2").
+    pub name: &'static str,
+    /// Tasks T.
+    pub tasks: usize,
+    /// Target rows N.
+    pub targets: usize,
+    /// Candidate blocks.
+    pub blocks: usize,
+    /// Rows per candidate block.
+    pub block_rows: usize,
+    /// Embedding dimension d.
+    pub dim: usize,
+    /// Conditioning rows n_D.
+    pub conditioning: usize,
+    /// Batch size B.
+    pub batch: u32,
+}
+
+/// W1: T=10, N=20,000, R=5,000 (100 blocks of 50), d=1,024, n_D=2,000, B=4.
+pub const W1: Shape = Shape {
+    name: "W1",
+    tasks: 10,
+    targets: 20_000,
+    blocks: 100,
+    block_rows: 50,
+    dim: 1024,
+    conditioning: 2000,
+    batch: 4,
+};
+
+/// W2: T=50, N=100,000, R=25,000 (500 blocks of 50), d=2,048, n_D=10,000, B=4.
+pub const W2: Shape = Shape {
+    name: "W2",
+    tasks: 50,
+    targets: 100_000,
+    blocks: 500,
+    block_rows: 50,
+    dim: 2048,
+    conditioning: 10_000,
+    batch: 4,
+};
+
+/// The three load averages of `/proc/loadavg`, recorded with every benchmark ("" where
+/// unreadable).
+pub fn load_average() -> String {
+    std::fs::read_to_string("/proc/loadavg")
+        .map(|s| s.split_whitespace().take(3).collect::<Vec<_>>().join(" "))
+        .unwrap_or_default()
+}
+
 /// Owned synthetic request data (i.i.d. uniform(−0.5, 0.5) embeddings, SplitMix64).
 pub struct Data {
     dim: usize,
