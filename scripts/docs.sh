@@ -29,10 +29,10 @@ import pdoc.render
 import amf_selector
 
 names = ["amf_selector"]
-def left_out(name: str) -> None:
-    print(f"    {name}: left out (a dependency is not installed here)", file=sys.stderr)
-    names.append(f"!{name}")  # pdoc's exclusion pattern: it descends into everything else
-for info in pkgutil.walk_packages(amf_selector.__path__, "amf_selector.", onerror=left_out):
+# A package that fails to import is excluded below when it is met; walk_packages then cannot
+# descend into it, which is what onerror=... silences. "!name" is pdoc's exclusion pattern: it
+# descends into everything else itself.
+for info in pkgutil.walk_packages(amf_selector.__path__, "amf_selector.", onerror=lambda _: None):
     if any(part.startswith("_") for part in info.name.split(".")):
         continue
     try:

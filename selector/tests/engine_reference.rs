@@ -1582,48 +1582,58 @@ fn paths_agree_on_a_mid_size_request() {
     }
 }
 
+/// (signal, n_D) of the ill-conditioned requests, mildest first.
+const ILL_CONDITIONED: [(f64, usize); 3] = [(3.0, 200), (10.0, 400), (100.0, 600)];
+
+/// One ill-conditioned request (see [`f32_stays_within_tolerance_on_ill_conditioned_requests`]):
+/// T = 4, N = 1,500, d = 48, 8 blocks of 10, `amf`, ρ² = 0.01, B = 3.
+fn ill_conditioned_request(signal: f64, n_d: usize) -> Req {
+    let (t, n, d, blocks, m) = (4usize, 1500usize, 48usize, 8usize, 10usize);
+    let mut rng = SplitMix(5);
+    let centers: Vec<Vec<f64>> = (0..t)
+        .map(|_| (0..d).map(|_| signal * rng.normal()).collect())
+        .collect();
+    let mut req = Req::empty(
+        d,
+        RankParams {
+            objective: Objective::Amf,
+            noise_var: 0.01,
+            batch_size: 3,
+            n_tasks: t as u32,
+            ..RankParams::default()
+        },
+    );
+    for a in 0..n {
+        req.targets.extend(
+            jitter(&mut rng, &centers[a % t], 1.0)
+                .iter()
+                .map(|&x| x as f32),
+        );
+    }
+    for a in 0..n_d {
+        req.cond.extend(
+            jitter(&mut rng, &centers[a % t], 1.0)
+                .iter()
+                .map(|&x| x as f32),
+        );
+    }
+    for b in 0..blocks {
+        let rows: Vec<Vec<f64>> = (0..m)
+            .map(|_| jitter(&mut rng, &centers[b % t], 1.0))
+            .collect();
+        req.push_block((b % t) as u32, &rows, None);
+    }
+    req
+}
+
 /// Ill-conditioned requests, where f32 round-off is amplified: embeddings concentrated on a
 /// few shared directions (task centres of norm ~√d·`signal` plus unit noise), many
 /// conditioning rows on the same directions and ρ² = 0.01, so that P = I + ΨᵀΨ/ρ² has
 /// eigenvalues spread over ~`n_D·signal²/ρ²`. f32 must stay within 1e-4 of f64 there too.
 #[test]
 fn f32_stays_within_tolerance_on_ill_conditioned_requests() {
-    let (t, n, d, blocks, m) = (4usize, 1500usize, 48usize, 8usize, 10usize);
-    for (signal, n_d) in [(3.0, 200usize), (10.0, 400), (100.0, 600)] {
-        let mut rng = SplitMix(5);
-        let centers: Vec<Vec<f64>> = (0..t)
-            .map(|_| (0..d).map(|_| signal * rng.normal()).collect())
-            .collect();
-        let mut req = Req::empty(
-            d,
-            RankParams {
-                objective: Objective::Amf,
-                noise_var: 0.01,
-                batch_size: 3,
-                n_tasks: t as u32,
-                ..RankParams::default()
-            },
-        );
-        for a in 0..n {
-            req.targets.extend(
-                jitter(&mut rng, &centers[a % t], 1.0)
-                    .iter()
-                    .map(|&x| x as f32),
-            );
-        }
-        for a in 0..n_d {
-            req.cond.extend(
-                jitter(&mut rng, &centers[a % t], 1.0)
-                    .iter()
-                    .map(|&x| x as f32),
-            );
-        }
-        for b in 0..blocks {
-            let rows: Vec<Vec<f64>> = (0..m)
-                .map(|_| jitter(&mut rng, &centers[b % t], 1.0))
-                .collect();
-            req.push_block((b % t) as u32, &rows, None);
-        }
+    for (signal, n_d) in ILL_CONDITIONED {
+        let mut req = ill_conditioned_request(signal, n_d);
         for objective in [Objective::Amf, Objective::Vtl] {
             req.params.objective = objective;
             for space in [Space::Weight, Space::Function] {
@@ -2104,43 +2114,9 @@ fn gpu_paths_agree_with_the_cpu_on_a_mid_size_request() {
 #[ignore = "needs an NVIDIA GPU: scripts/gpu_test.sh"]
 fn gpu_precisions_on_ill_conditioned_requests() {
     require_gpu();
-    let (t, n, d, blocks, m) = (4usize, 1500usize, 48usize, 8usize, 10usize);
     let mut records = Vec::new();
-    for (signal, n_d) in [(3.0, 200usize), (10.0, 400), (100.0, 600)] {
-        let mut rng = SplitMix(5);
-        let centers: Vec<Vec<f64>> = (0..t)
-            .map(|_| (0..d).map(|_| signal * rng.normal()).collect())
-            .collect();
-        let mut req = Req::empty(
-            d,
-            RankParams {
-                objective: Objective::Amf,
-                noise_var: 0.01,
-                batch_size: 3,
-                n_tasks: t as u32,
-                ..RankParams::default()
-            },
-        );
-        for a in 0..n {
-            req.targets.extend(
-                jitter(&mut rng, &centers[a % t], 1.0)
-                    .iter()
-                    .map(|&x| x as f32),
-            );
-        }
-        for a in 0..n_d {
-            req.cond.extend(
-                jitter(&mut rng, &centers[a % t], 1.0)
-                    .iter()
-                    .map(|&x| x as f32),
-            );
-        }
-        for b in 0..blocks {
-            let rows: Vec<Vec<f64>> = (0..m)
-                .map(|_| jitter(&mut rng, &centers[b % t], 1.0))
-                .collect();
-            req.push_block((b % t) as u32, &rows, None);
-        }
+    for (signal, n_d) in ILL_CONDITIONED {
+        let mut req = ill_conditioned_request(signal, n_d);
         for objective in [Objective::Amf, Objective::Vtl] {
             req.params.objective = objective;
             let reference = run_path(&req, &Path::forced(Space::Weight, Precision::F64, 2));
