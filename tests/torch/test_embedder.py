@@ -35,6 +35,10 @@ from policies import (
 N = 13
 SEED = 1234
 METHODS = ("closed_form", "vmap_grad")
+# Rows of one batch computed in chunks, or in two calls, against one call: float32 GEMMs of
+# different batch sizes block (and so round) differently on some CPUs (seen on an AMD EPYC: 1 of
+# 2,000 entries off by 3 ulp), so these agree to a few float32 ulp, not bit for bit.
+SPLIT_TOL = {"rtol": 1e-5, "atol": 1e-6}
 
 
 def _obs(n: int = N, seed: int = 1) -> torch.Tensor:
@@ -253,10 +257,8 @@ def test_chunked_write_equals_one_call(label):
     out = np.full_like(whole, np.nan)
     kw = {"actions": actions} if label == "demo" else {"seed": SEED} if label == "sampled" else {}
     assert embedder.write(obs, out=out, **kw) is out
-    np.testing.assert_allclose(out, whole, rtol=1e-6, atol=1e-7)
-    np.testing.assert_allclose(
-        _call(embedder, obs, label, actions).numpy(), whole, rtol=1e-6, atol=1e-7
-    )
+    np.testing.assert_allclose(out, whole, **SPLIT_TOL)
+    np.testing.assert_allclose(_call(embedder, obs, label, actions).numpy(), whole, **SPLIT_TOL)
 
 
 def test_write_into_row_slices_of_one_array():
@@ -266,7 +268,7 @@ def test_write_into_row_slices_of_one_array():
     out = np.zeros((15, embedder.dim()), np.float32)
     embedder.write(a, out=out[:9])
     embedder.write(b, out=out[9:])
-    np.testing.assert_allclose(out, embedder(torch.cat([a, b])).numpy(), rtol=1e-6, atol=1e-7)
+    np.testing.assert_allclose(out, embedder(torch.cat([a, b])).numpy(), **SPLIT_TOL)
 
 
 def test_sampled_is_deterministic_and_independent_of_chunking():
@@ -278,10 +280,10 @@ def test_sampled_is_deterministic_and_independent_of_chunking():
     other_seed = Embedder(model, "4", label="sampled")(obs, seed=8)
     assert not torch.allclose(first, other_seed)
     chunked = Embedder(model, "4", label="sampled", chunk_rows=3)(obs, seed=7)
-    torch.testing.assert_close(chunked, first, rtol=1e-6, atol=1e-7)
+    torch.testing.assert_close(chunked, first, **SPLIT_TOL)
     # A batch split in two calls with row_offset gives the rows of the whole batch.
     tail = Embedder(model, "4", label="sampled")(obs[25:], seed=7, row_offset=25)
-    torch.testing.assert_close(tail, first[25:], rtol=1e-6, atol=1e-7)
+    torch.testing.assert_close(tail, first[25:], **SPLIT_TOL)
     # Without the offset those rows get other noise.
     assert not torch.allclose(Embedder(model, "4", label="sampled")(obs[25:], seed=7), first[25:])
 
