@@ -21,7 +21,7 @@ from pathlib import Path
 
 from ._install import BINARY_NAME, checkout_root, installed_binary
 
-__all__ = ["default_selector_binary", "selector_process"]
+__all__ = ["default_selector_binary", "exit_on_sigterm", "selector_process"]
 
 #: Lines of the selector's log kept for the error of a failed start.
 _LOG_TAIL = 50
@@ -54,6 +54,28 @@ def default_selector_binary() -> Path:
     if found:
         return Path(found)
     return built if built is not None else Path(BINARY_NAME)
+
+
+def exit_on_sigterm() -> None:
+    """Make SIGTERM end this process the way Ctrl-C does: by an exception that unwinds it.
+
+    The default action of SIGTERM ends the process at once, without running ``finally``
+    blocks, so the children a script started in ``with`` blocks (the selector of
+    :func:`selector_process`, rollout worker pools) would outlive it. With this handler SIGTERM
+    raises ``SystemExit(128 + SIGTERM)`` in the main thread, those blocks stop their children,
+    and the exit status is the shell's for a terminated process. Only the command-line entry
+    points call it; a library never replaces a signal handler. Does nothing outside the main
+    thread or where a handler other than the default is already installed.
+    """
+    if threading.current_thread() is not threading.main_thread():
+        return
+    if signal.getsignal(signal.SIGTERM) is not signal.SIG_DFL:
+        return
+
+    def _raise_system_exit(signum: int, _frame: object) -> None:
+        raise SystemExit(128 + signum)
+
+    signal.signal(signal.SIGTERM, _raise_system_exit)
 
 
 @contextmanager

@@ -2,6 +2,10 @@
 
 from __future__ import annotations
 
+import signal
+import subprocess
+import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -35,3 +39,51 @@ def test_a_missing_binary_names_the_build_command(tmp_path: Path):
 def test_the_default_binary_honours_the_environment(monkeypatch, tmp_path: Path):
     monkeypatch.setenv("AMF_SELECTOR_BIN", str(tmp_path / "x"))
     assert amf_selector.default_selector_binary() == tmp_path / "x"
+
+
+def _children(pid: int) -> set[int]:
+    """Return the live child processes of ``pid`` (from /proc, every thread's list)."""
+    found: set[int] = set()
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        found.update(int(c) for c in (task / "children").read_text().split())
+    return found
+
+
+def _alive(pid: int) -> bool:
+    """Return whether ``pid`` runs (a zombie nobody has reaped yet counts as ended)."""
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except FileNotFoundError:
+        return False
+    return stat.rsplit(")", 1)[1].split()[0] != "Z"
+
+
+def test_sigterm_to_a_demo_stops_its_selector_and_workers(tmp_path: Path, selector_bin: Path):
+    """A demo ended by SIGTERM (a job scheduler's stop) leaves no selector or worker behind."""
+    demo = subprocess.Popen(
+        [sys.executable, "-m", "amf_selector.demo.integrator", "--out", str(tmp_path / "out")]
+        + ["--selector-bin", str(selector_bin), "--coverage", "2", "--seeds", "4"]
+        + ["--rounds", "20", "--workers", "2", "--quiet"],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        deadline = time.monotonic() + 60
+        children: set[int] = set()
+        # The selector and the two rollout workers (plus the pool's manager process).
+        while len(children) < 3 and time.monotonic() < deadline and demo.poll() is None:
+            children |= _children(demo.pid)
+            time.sleep(0.05)
+        assert demo.poll() is None, demo.stderr.read() if demo.stderr else ""
+        assert len(children) >= 3, f"children seen: {children}"
+        demo.send_signal(signal.SIGTERM)
+        assert demo.wait(timeout=60) == 128 + signal.SIGTERM
+        deadline = time.monotonic() + 15
+        while any(_alive(c) for c in children) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert not [c for c in children if _alive(c)], "children outlived the demo"
+    finally:
+        if demo.poll() is None:
+            demo.kill()
+            demo.wait()

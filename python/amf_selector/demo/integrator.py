@@ -52,7 +52,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from ..process import default_selector_binary, selector_process
+from ..process import default_selector_binary, exit_on_sigterm, selector_process
 
 __all__ = [
     "STRATEGIES",
@@ -948,14 +948,20 @@ def run_experiment(
             ) as pool:
                 futures = [pool.submit(_worker_run, config, k, s, seed) for k, s, seed in jobs]
                 pending = set(range(len(futures)))
-                while pending:
-                    try:
-                        bar.update(ticks.get(timeout=0.2))
-                    except queue.Empty:
-                        pass
-                    for i in [i for i in pending if futures[i].done()]:
-                        futures[i].result()  # raise a worker's error at once
-                        pending.discard(i)
+                try:
+                    while pending:
+                        try:
+                            bar.update(ticks.get(timeout=0.2))
+                        except queue.Empty:
+                            pass
+                        for i in [i for i in pending if futures[i].done()]:
+                            futures[i].result()  # raise a worker's error at once
+                            pending.discard(i)
+                except BaseException:
+                    # An error, Ctrl-C or SIGTERM: drop the queued runs (leaving the block would
+                    # otherwise wait for every one of them); the runs in progress end first.
+                    pool.shutdown(wait=True, cancel_futures=True)
+                    raise
                 results = [f.result() for f in futures]
             while True:
                 try:
@@ -1244,4 +1250,5 @@ def _selector_for(args: argparse.Namespace) -> Iterator[str | None]:
 
 
 if __name__ == "__main__":
+    exit_on_sigterm()  # children (selector, workers) stop with this process
     sys.exit(main())

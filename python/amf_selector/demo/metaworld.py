@@ -57,7 +57,7 @@ from tqdm import tqdm
 
 import amf_selector
 
-from ..process import selector_process
+from ..process import exit_on_sigterm, selector_process
 from ..torch import AdaptivePrior, Embedder, GaussianNLL, trajectory_log_likelihoods
 from ._report import bootstrap_mean_ci, format_table, plot_success
 from .metaworld_env import (
@@ -1257,4 +1257,5 @@ def _jsonable(value: Any) -> Any:
 
 
 if __name__ == "__main__":
+    exit_on_sigterm()  # children (selector, workers) stop with this process
     sys.exit(main())

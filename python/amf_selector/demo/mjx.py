@@ -61,7 +61,7 @@ from ..jax.policy import (
     mixture_sample,
     mlp_features,
 )
-from ..process import selector_process
+from ..process import exit_on_sigterm, selector_process
 from .mjx_env import ACTION_DIM, ReachConfig, ReachEnv, Rollouts
 
 __all__ = [
@@ -923,4 +923,5 @@ def _jsonable(value: Any) -> Any:
 
 
 if __name__ == "__main__":
+    exit_on_sigterm()  # children (selector, workers) stop with this process
     sys.exit(main())

@@ -41,7 +41,7 @@ import amf_selector
 
 from ..jax import Embedder
 from ..jax.policy import init_mlp_policy, mlp_features
-from ..process import selector_process
+from ..process import exit_on_sigterm, selector_process
 from .mjx import (
     ExperimentConfig,
     RoundView,
@@ -376,4 +376,5 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
+    exit_on_sigterm()  # children (selector, workers) stop with this process
     sys.exit(main())
