@@ -216,3 +216,16 @@ def test_the_engine_module_map_lists_every_module_below_its_users():
         if order.index(used) > i
     ]
     assert not upward, "\n".join(upward)
+
+
+def test_the_documents_name_the_current_protocol_version():
+    """Every "wire protocol N" / "now N" the README and the design document print is current."""
+    from amf_selector import PROTOCOL_VERSION
+
+    stated = []
+    for name in ("README.md", DESIGN):
+        text = (REPO / name).read_text(encoding="utf-8")
+        stated += [(name, int(n)) for n in re.findall(r"wire protocol (\d+)\)", text)]
+        stated += [(name, int(n)) for n in re.findall(r"`PROTOCOL_VERSION` \(now (\d+)\)", text)]
+    assert stated, "the README's --version example and the design's PROTOCOL_VERSION are gone"
+    assert [s for s in stated if s[1] != PROTOCOL_VERSION] == []
