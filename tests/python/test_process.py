@@ -42,10 +42,15 @@ def test_the_default_binary_honours_the_environment(monkeypatch, tmp_path: Path)
 
 
 def _children(pid: int) -> set[int]:
-    """Return the live child processes of ``pid`` (from /proc, every thread's list)."""
+    """Return the processes whose parent is ``pid`` (from every /proc/PID/stat)."""
     found: set[int] = set()
-    for task in Path(f"/proc/{pid}/task").iterdir():
-        found.update(int(c) for c in (task / "children").read_text().split())
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except (FileNotFoundError, ProcessLookupError):
+            continue  # ended while we looked
+        if int(fields[1]) == pid:
+            found.add(int(stat.parent.name))
     return found
 
 
