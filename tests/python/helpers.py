@@ -188,3 +188,16 @@ def with_sections(header: wire.ResponseHeader, arrays: dict[wire.Field, np.ndarr
     header.n_sections = len(placed)
     header.payload_bytes = end
     return buffer
+
+
+def proc_stat_fields(pid: int | str) -> list[str] | None:
+    """Return the fields of ``/proc/PID/stat`` after the command name, or None if it has ended.
+
+    Field 0 is the state (``Z`` for a zombie), 1 the parent pid, 11 and 12 utime and stime in
+    clock ticks (``proc(5)`` numbers them from 3).
+    """
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()
+    except (FileNotFoundError, ProcessLookupError):
+        return None

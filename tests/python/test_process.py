@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 
 import amf_selector
-from helpers import assert_agrees, separated_request
+from helpers import assert_agrees, proc_stat_fields, separated_request
 
 
 def test_a_script_owned_selector_serves_and_stops(selector_bin: Path):
@@ -42,25 +42,19 @@ def test_the_default_binary_honours_the_environment(monkeypatch, tmp_path: Path)
 
 
 def _children(pid: int) -> set[int]:
-    """Return the processes whose parent is ``pid`` (from every /proc/PID/stat)."""
+    """Return the processes whose parent is ``pid``."""
     found: set[int] = set()
-    for stat in Path("/proc").glob("[0-9]*/stat"):
-        try:
-            fields = stat.read_text().rsplit(")", 1)[1].split()
-        except (FileNotFoundError, ProcessLookupError):
-            continue  # ended while we looked
-        if int(fields[1]) == pid:
-            found.add(int(stat.parent.name))
+    for entry in Path("/proc").glob("[0-9]*"):
+        fields = proc_stat_fields(entry.name)
+        if fields is not None and int(fields[1]) == pid:
+            found.add(int(entry.name))
     return found
 
 
 def _alive(pid: int) -> bool:
     """Return whether ``pid`` runs (a zombie nobody has reaped yet counts as ended)."""
-    try:
-        stat = Path(f"/proc/{pid}/stat").read_text()
-    except FileNotFoundError:
-        return False
-    return stat.rsplit(")", 1)[1].split()[0] != "Z"
+    fields = proc_stat_fields(pid)
+    return fields is not None and fields[0] != "Z"
 
 
 def test_sigterm_to_a_demo_stops_its_selector_and_workers(tmp_path: Path, selector_bin: Path):

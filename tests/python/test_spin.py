@@ -18,15 +18,15 @@ import pytest
 
 import amf_selector
 from conftest import Selector, unique_instance
-from helpers import assert_agrees, separated_request
+from helpers import assert_agrees, proc_stat_fields, separated_request
 
 WINDOW_US = 2000
 
 
 def cpu_seconds(pid: int) -> float:
     """Return the CPU seconds (user + system) a process has used."""
-    with open(f"/proc/{pid}/stat") as f:
-        fields = f.read().rsplit(")", 1)[1].split()
+    fields = proc_stat_fields(pid)
+    assert fields is not None, f"process {pid} has ended"
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
