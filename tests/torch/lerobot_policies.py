@@ -1,9 +1,10 @@
 """Small LeRobot 0.6.1 policies and batches for the adapter tests, built offline.
 
-Real ``ACTPolicy`` / ``DiffusionPolicy`` classes from configs with random weights
-(``pretrained_backbone_weights=None``; ``HF_HUB_OFFLINE=1`` so nothing can be downloaded),
-small enough for a few seconds on 2 cores; the image variants use one small camera (3x32x32 for
-ACT, 3x64x64 for Diffusion) through the configs' real ResNet-18 backbone. The per-sample
+Real ``ACTPolicy`` / ``DiffusionPolicy`` classes from configs with random weights, built by
+:mod:`amf_selector.lerobot.build` (``pretrained_backbone_weights=None``; ``HF_HUB_OFFLINE=1`` so
+nothing can be downloaded), small enough for a few seconds on 2 cores; the image variants use
+one small camera (3x32x32 for ACT, 3x64x64 for Diffusion) through the configs' real ResNet-18
+backbone. The per-sample
 reference is LeRobot's own loss, ``policy.forward(one_row_batch)``, differentiated by
 ``torch.autograd.grad``.
 """
@@ -19,10 +20,10 @@ import torch
 os.environ.setdefault("HF_HUB_OFFLINE", "1")  # nothing may be downloaded
 
 from lerobot.configs.types import FeatureType, PolicyFeature  # noqa: E402
-from lerobot.policies.act.configuration_act import ACTConfig  # noqa: E402
 from lerobot.policies.act.modeling_act import ACTPolicy  # noqa: E402
-from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig  # noqa: E402
 from lerobot.policies.diffusion.modeling_diffusion import DiffusionPolicy  # noqa: E402
+
+from amf_selector.lerobot import build  # noqa: E402
 
 STATE, ENV, ACTIONS, CAMERA = 3, 5, 2, "observation.images.top"
 IMAGE = (3, 32, 32)  # ACT's camera; Diffusion's spatial softmax needs a 2x2 feature map: 64x64
@@ -49,46 +50,23 @@ def action_feature() -> dict[str, PolicyFeature]:
 
 def act_policy(seed: int = 0, images: bool = False, **overrides: Any) -> ACTPolicy:
     """Build a small ACT (one encoder and decoder layer, dim_model 16) in eval mode."""
-    torch.manual_seed(seed)
-    options: dict[str, Any] = {
-        "chunk_size": CHUNK,
-        "n_action_steps": CHUNK,
-        "dim_model": 16,
-        "n_heads": 2,
-        "dim_feedforward": 32,
-        "n_encoder_layers": 1,
-        "n_decoder_layers": 1,
-        "n_vae_encoder_layers": 1,
-        "pretrained_backbone_weights": None,
-        "device": "cpu",
-        **overrides,
-    }
-    cfg = ACTConfig(input_features=features(images), output_features=action_feature(), **options)
-    policy = ACTPolicy(cfg).eval()
+    options: dict[str, Any] = {"chunk_size": CHUNK, "n_action_steps": CHUNK, **overrides}
+    policy = build.act_policy(features(images), action_feature(), seed=seed, **options)
     _spread(policy.model.action_head, seed)
     return policy
 
 
 def diffusion_policy(seed: int = 0, images: bool = False, **overrides: Any) -> DiffusionPolicy:
     """Build a small Diffusion Policy (U-Net down_dims (16, 32), horizon 8) in eval mode."""
-    torch.manual_seed(seed)
     options: dict[str, Any] = {
         "horizon": HORIZON,
         "n_obs_steps": OBS_STEPS,
         "n_action_steps": 4,
-        "down_dims": (16, 32),
-        "diffusion_step_embed_dim": 16,
-        "spatial_softmax_num_keypoints": 8,
-        "pretrained_backbone_weights": None,
-        "device": "cpu",
         **overrides,
     }
-    cfg = DiffusionConfig(
-        input_features=features(images, DIFFUSION_IMAGE),
-        output_features=action_feature(),
-        **options,
+    return build.diffusion_policy(
+        features(images, DIFFUSION_IMAGE), action_feature(), seed=seed, **options
     )
-    return DiffusionPolicy(cfg).eval()
 
 
 def _spread(linear: torch.nn.Linear, seed: int) -> None:

@@ -11,6 +11,8 @@ diffusers, installed by ``scripts/setup.sh``). The client core never imports thi
   lower bound (:meth:`DiffusionEmbedder.elbo`).
 * :func:`episode_log_likelihoods`: a pool request's ``traj_loglik`` from per-frame
   log-likelihoods.
+* :mod:`amf_selector.lerobot.build` (imported on its own: it imports LeRobot): small ACT and
+  Diffusion policies built offline from a config, random weights, no pre-trained backbone.
 
 Both take LeRobot batches after the policy's own pre-processor
 (``make_pre_post_processors(cfg, dataset_stats=...)``). See
