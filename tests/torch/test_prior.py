@@ -87,6 +87,26 @@ def test_loss_and_its_gradients():
     assert mixed.alpha_logit.grad is not None and torch.all(mixed.alpha_logit.grad != 0)
 
 
+def test_mix_takes_any_components_log_likelihoods():
+    # What a non-Gaussian policy (ACT's Laplace chunks) uses: the weights and the penalty alone.
+    mixed = _mixture()
+    logp_t, logp_0 = torch.tensor([-1.0, -2.0, -30.0, 0.5]), torch.tensor([-3.0, -2.0, 0.0, 0.5])
+    task = torch.tensor([0, 1, 2, 2])
+    alpha = 1 / (1 + np.exp(-np.array([-1.0, 0.5, 2.0])))[task.numpy()]
+    ref = np.log(alpha * np.exp(logp_t.double().numpy()) + (1 - alpha) * np.exp(logp_0.numpy()))
+    got = mixed.mix(task, logp_t, logp_0)
+    np.testing.assert_allclose(got.detach().numpy(), ref, rtol=1e-6)
+    penalty = float(mixed.penalty().detach())
+    loss = mixed.posterior_loss(got, torch.tensor([1.0, 0.0, 1.0, 1.0]))
+    assert math.isclose(
+        float(loss.detach()), (penalty - (ref[0] + ref[2] + ref[3])) / 3, rel_tol=1e-6
+    )
+    with pytest.raises(ValueError, match="logp_theta and logp_0 must both have shape"):
+        mixed.mix(task, logp_t, logp_0[:3])
+    with pytest.raises(ValueError, match="task must have shape"):
+        mixed.mix(task[:3], logp_t, logp_0)
+
+
 def test_training_on_one_task_moves_only_its_alpha():
     torch.manual_seed(0)
     mixed = AdaptivePrior(gaussian_mlp(), n_tasks=T, alpha0=0.2, strength=0.05)

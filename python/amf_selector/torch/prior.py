@@ -145,11 +145,37 @@ class AdaptivePrior(nn.Module):
 
     def log_prob(self, obs: Any, task: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """``log(alpha(c) pi_theta(a|s,c) + (1 - alpha(c)) pi_0(a|s,c))`` per row, shape (n,)."""
-        logit = self.alpha_logit[self._task(task, int(action.shape[0]))]
+        self._task(task, int(action.shape[0]))
         logp_t = self.gaussian.log_prob(self.policy(obs), action)
         with torch.no_grad():
             logp_0 = self.gaussian.log_prob(self.prior(obs), action)
-        return torch.logaddexp(F.logsigmoid(logit) + logp_t, F.logsigmoid(-logit) + logp_0)
+        return self.mix(task, logp_t, logp_0)
+
+    def mix(
+        self, task: torch.Tensor, logp_theta: torch.Tensor, logp_0: torch.Tensor
+    ) -> torch.Tensor:
+        """Return the mixture's log-likelihood per row from each component's, shape (n,).
+
+        ``log(alpha(c) exp(logp_theta) + (1 - alpha(c)) exp(logp_0))``. It does not look at
+        what the components are, so a policy whose likelihood is not this module's Gaussian
+        (LeRobot's ACT, whose L1 loss is a Laplace likelihood of its action chunk;
+        ``python/amf_selector/lerobot/README.md``) gets the same weights and, with
+        :meth:`posterior_loss`, the same training objective from its own log-likelihoods.
+
+        Parameters
+        ----------
+        task : torch.Tensor, shape (n,), integer
+            Each row's task.
+        logp_theta, logp_0 : torch.Tensor, shape (n,)
+            ``log pi_theta(a | s, c)`` (with gradients when training) and ``log pi_0(a | s, c)``.
+        """
+        if tuple(logp_theta.shape) != tuple(logp_0.shape) or logp_theta.dim() != 1:
+            raise ValueError(
+                "logp_theta and logp_0 must both have shape (n,); got "
+                f"{tuple(logp_theta.shape)} and {tuple(logp_0.shape)}"
+            )
+        logit = self.alpha_logit[self._task(task, int(logp_theta.shape[0]))]
+        return torch.logaddexp(F.logsigmoid(logit) + logp_theta, F.logsigmoid(-logit) + logp_0)
 
     def penalty(self) -> torch.Tensor:
         """``strength * sum_c (alpha_logit[c] - logit(alpha0))**2``."""
@@ -169,7 +195,13 @@ class AdaptivePrior(nn.Module):
         divided by the number of rows so that the learning rate does not depend on the data
         size.
         """
-        logp = self.log_prob(obs, task, action)
+        return self.posterior_loss(self.log_prob(obs, task, action), mask)
+
+    def posterior_loss(self, logp: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
+        """:meth:`loss` from the mixture's log-likelihood per row (:meth:`log_prob`, :meth:`mix`).
+
+        ``(penalty - sum_rows mask * logp) / max(sum(mask), 1)``, a scalar.
+        """
         if mask is None:
             weights = torch.ones_like(logp)
         else:
