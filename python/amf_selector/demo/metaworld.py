@@ -36,7 +36,6 @@ interrupted ``--full`` run continues where it stopped.
 from __future__ import annotations
 
 import argparse
-import copy
 import hashlib
 import json
 import math
@@ -58,10 +57,10 @@ from tqdm import tqdm
 import amf_selector
 
 from ..process import exit_on_sigterm, selector_process
-from ..torch import AdaptivePrior, Embedder, GaussianNLL, trajectory_log_likelihoods
 from ._report import bootstrap_mean_ci, format_table, plot_success
 from .metaworld_env import (
     TASK_SETS,
+    Actor,
     EnvConfig,
     Episode,
     EpisodeSpec,
@@ -70,10 +69,9 @@ from .metaworld_env import (
     default_goal_mode,
     episode_seed,
     first_state_classifier,
-    observe,
     resolve_tasks,
 )
-from .metaworld_policy import GaussianMLP, PolicyActor, fit
+from .metaworld_policy import LoopPolicy, MLPPolicy
 
 __all__ = [
     "STRATEGIES",
@@ -92,8 +90,6 @@ STRATEGIES: dict[str, tuple[str, bool]] = {
     "vtl": ("vtl", True),
     "amf-noprior": ("amf", False),
 }
-#: The alpha logit that makes the mixture pi_theta alone (sigmoid(1e4) == 1 in float32).
-_NO_PRIOR_LOGIT = 1.0e4
 DEFAULT_SEEDS = 2
 FULL_SEEDS = 10
 
@@ -337,32 +333,34 @@ class Timer:
         self.counts[name] = self.counts.get(name, 0) + int(n)
 
 
-def _rows(episodes: Sequence[Episode], n_tasks: int) -> tuple[torch.Tensor, ...]:
-    """Training rows (policy input, task, action) of every step of ``episodes``."""
-    states = np.concatenate([e.states for e in episodes])
-    tasks = np.concatenate([np.full(e.length, e.task) for e in episodes])
-    actions = np.concatenate([e.actions for e in episodes])
-    obs = observe(states, tasks, n_tasks)
-    return (
-        torch.from_numpy(obs),
-        torch.from_numpy(tasks.astype(np.int64)),
-        torch.from_numpy(actions),
-    )
+#: ``--policy`` names, in the order ``--help`` lists them.
+POLICIES = ("mlp", "act", "diffusion")
 
 
-def _padded(episodes: Sequence[Episode]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """States (M, L, S), actions (M, L, A) and the step mask (M, L) of ``episodes``, zero-padded."""
-    steps = max(e.length for e in episodes)
-    m, s, a = len(episodes), episodes[0].states.shape[1], episodes[0].actions.shape[1]
-    states, actions = np.zeros((m, steps, s), np.float32), np.zeros((m, steps, a), np.float32)
-    mask = np.zeros((m, steps), bool)
-    for i, e in enumerate(episodes):
-        states[i, : e.length], actions[i, : e.length], mask[i, : e.length] = e.states, e.actions, 1
-    return torch.from_numpy(states), torch.from_numpy(actions), torch.from_numpy(mask)
+def make_policy(name: str, setting: Setting, config: LoopConfig) -> LoopPolicy:
+    """Return the loop's policy family ``name`` (:data:`POLICIES`) for a setting.
+
+    The LeRobot policies are imported only when asked for (LeRobot is a heavy import).
+
+    Raises
+    ------
+    ValueError
+        For an unknown name, or an option of ``config`` that the policy cannot take (named).
+    """
+    if name == "mlp":
+        return MLPPolicy(setting.env, config)
+    if name in ("act", "diffusion"):
+        from .metaworld_lerobot import LeRobotLoopPolicy
+
+        return LeRobotLoopPolicy(name, setting.env, config)
+    raise ValueError(f"policy: unknown {name!r}; known are {', '.join(POLICIES)}")
 
 
 class Learner:
     """The torch side of one setting: pre-training, the pool request, fine-tuning.
+
+    Every policy-specific step goes through ``policy`` (a :class:`LoopPolicy`); this class
+    times them and assembles the pool request, the same for every policy.
 
     Parameters
     ----------
@@ -370,128 +368,56 @@ class Learner:
         The tasks and pre-training tasks.
     config : LoopConfig
         The loop.
+    policy : LoopPolicy, optional
+        The policy family (default: the MLP Gaussian).
     """
 
-    def __init__(self, setting: Setting, config: LoopConfig) -> None:
+    def __init__(
+        self, setting: Setting, config: LoopConfig, policy: LoopPolicy | None = None
+    ) -> None:
         self.setting, self.config = setting, config
         self.n_tasks = setting.env.n_tasks
-        self.gaussian = GaussianNLL()
+        self.policy = policy if policy is not None else MLPPolicy(setting.env, config)
         self.timer = Timer()
 
-    def pretrain(self, demos: Sequence[Episode], seed: int) -> GaussianMLP:
+    def pretrain(self, demos: Sequence[Episode], held_out: Sequence[Episode], seed: int) -> Any:
         """Behavioural cloning of a fresh policy on ``demos``: the frozen ``pi_0``."""
-        cfg, env = self.config, self.setting.env
-        torch.manual_seed(seed)
-        policy = GaussianMLP(env.obs_dim, hidden=cfg.hidden)
-        obs, _, actions = _rows(demos, self.n_tasks)
-        policy.set_normalizer(obs, env.state_dim)
-
-        def loss(rows: torch.Tensor) -> torch.Tensor:
-            return -self.gaussian.log_prob(policy(obs[rows]), actions[rows]).mean()
-
         with self.timer.stage("pre-training"):
-            fit(
-                list(policy.parameters()),
-                loss,
-                obs.shape[0],
-                steps=cfg.pretrain_steps,
-                batch_size=cfg.minibatch,
-                lr=cfg.pretrain_lr,
-                seed=seed,
-            )
-        return policy.eval()
+            return self.policy.pretrain(demos, held_out, seed)
 
-    def mixture(self, prior: GaussianMLP, adaptive: bool) -> AdaptivePrior:
-        """Return the fine-tuned policy: ``pi_theta`` (a copy of ``prior``) mixed with ``prior``.
+    def start(self, prior: Any, adaptive: bool) -> Any:
+        """Return a fresh policy to fine-tune from ``prior`` (with or without the prior)."""
+        return self.policy.start(prior, adaptive)
 
-        Without the adaptive prior alpha is pinned at 1 (``pi_theta`` alone) and not trained.
-        """
-        cfg = self.config
-        mixed = AdaptivePrior(
-            copy.deepcopy(prior),
-            self.n_tasks,
-            alpha0=cfg.alpha0,
-            strength=cfg.prior_strength,
-            prior=copy.deepcopy(prior),
-        )
-        if not adaptive:
-            with torch.no_grad():
-                mixed.alpha_logit.fill_(_NO_PRIOR_LOGIT)
-            mixed.alpha_logit.requires_grad_(False)
-        return mixed.eval()
-
-    def finetune(self, mixed: AdaptivePrior, demos: Sequence[Episode], adaptive: bool, seed: int):
-        """Continue training ``pi_theta`` (and alpha) on the fine-tuning demonstrations."""
-        cfg = self.config
-        obs, tasks, actions = _rows(demos, self.n_tasks)
-        theta = mixed.policy
-        if adaptive:
-
-            def loss(rows: torch.Tensor) -> torch.Tensor:
-                return mixed.loss(obs[rows], tasks[rows], actions[rows])
-
-            params: dict[str, Any] = {
-                "theta": list(theta.parameters()),
-                "alpha": [mixed.alpha_logit],
-            }
-            lr: dict[str, float] | float = {"theta": cfg.finetune_lr, "alpha": cfg.alpha_lr}
-        else:
-
-            def loss(rows: torch.Tensor) -> torch.Tensor:
-                return -self.gaussian.log_prob(theta(obs[rows]), actions[rows]).mean()
-
-            params, lr = {"theta": list(theta.parameters())}, {"theta": cfg.finetune_lr}
+    def finetune(self, tuned: Any, demos: Sequence[Episode], adaptive: bool, seed: int) -> None:
+        """Continue training on the fine-tuning demonstrations."""
         with self.timer.stage("fine-tuning"):
-            mixed.train()
-            fit(
-                params,
-                loss,
-                obs.shape[0],
-                steps=cfg.finetune_steps,
-                batch_size=cfg.minibatch,
-                lr=lr,
-                seed=seed,
-            )
-            mixed.eval()
+            self.policy.finetune(tuned, demos, adaptive, seed)
 
     def pool_arrays(
-        self, mixed: AdaptivePrior, demos: Sequence[Episode], rollouts: Sequence[Episode], seed: int
+        self, tuned: Any, demos: Sequence[Episode], rollouts: Sequence[Episode], seed: int
     ) -> dict[str, np.ndarray]:
         """Return the arrays of a pool request: the demonstrations, then the policy's rollouts.
 
         Every ``state_stride``-th state of every trajectory, paired with every task, is embedded
         (``pool_embeddings[c, s]``); the demonstrations' states paired with their own task are
-        the conditioning rows; ``traj_loglik[i, c]`` is the mixture's log-likelihood of
+        the conditioning rows; ``traj_loglik[i, c]`` is the policy's log-likelihood of
         trajectory i's actions with its states re-paired with task c.
         """
         cfg, t = self.config, self.n_tasks
         trajectories = [*demos, *rollouts]
-        sub = [e.states[:: cfg.state_stride] for e in trajectories]
-        lengths = np.array([len(x) for x in sub])
-        states = np.concatenate(sub)
-        s = states.shape[0]
+        lengths = np.array([len(range(0, e.length, cfg.state_stride)) for e in trajectories])
         pool_traj = np.repeat(np.arange(len(trajectories), dtype=np.uint32), lengths)
         traj_task = np.array([e.task for e in trajectories], np.uint32)
-        embedder = Embedder(mixed.policy, "head", label=cfg.label)
-        d = embedder.n_parameters
-        embeddings = np.empty((t, s, d), np.float32)
         with self.timer.stage("embeddings"):
-            obs = observe(states[None], np.arange(t)[:, None], t).reshape(t * s, -1)
-            embedder.write(
-                torch.from_numpy(obs),
-                out=embeddings.reshape(t * s, d),
-                seed=seed if cfg.label == "sampled" else None,
+            embeddings = self.policy.embeddings(tuned, trajectories, cfg.state_stride, seed)
+        if embeddings.shape[:2] != (t, pool_traj.shape[0]):
+            raise RuntimeError(
+                f"the {self.policy.name} policy embedded {embeddings.shape[:2]} (tasks, states); "
+                f"the pool has ({t}, {pool_traj.shape[0]})"
             )
         with self.timer.stage("log-likelihoods"):
-            padded_states, padded_actions, mask = _padded(trajectories)
-
-            def log_prob(x: torch.Tensor, c: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
-                codes = torch.nn.functional.one_hot(c, t).to(x.dtype)
-                return mixed.log_prob(torch.cat([x, codes], dim=1), c, a)
-
-            loglik = trajectory_log_likelihoods(
-                log_prob, padded_states, padded_actions, n_tasks=t, mask=mask
-            ).numpy()
+            loglik = self.policy.log_likelihoods(tuned, trajectories, seed)
         demo_rows = np.flatnonzero(pool_traj < len(demos))
         conditioning = embeddings[traj_task[pool_traj[demo_rows]], demo_rows]
         return {
@@ -512,7 +438,7 @@ class SeedSetup:
     """What every strategy of one seed of one setting shares."""
 
     seed: int
-    prior: GaussianMLP
+    prior: Any
     pretrain: list[Episode]
     pretrain_counts: np.ndarray
     pretrain_source: ExpertSource
@@ -552,7 +478,7 @@ class RunResult:
 
 def _evaluate(
     rollouts: Rollouts,
-    actor: PolicyActor,
+    actor: Actor,
     eval_specs: list[EpisodeSpec],
     pool_specs: list[EpisodeSpec],
     timer: Timer,
@@ -589,16 +515,18 @@ def prepare_seed(learner: Learner, rollouts: Rollouts, seed: int) -> SeedSetup:
     counts = np.zeros(t, np.uint32)
     for c in setting.pretrain:
         counts[c] = cfg.pretrain_demos
-    prior = learner.pretrain(pretrain, seed)
+    # The bank's first demonstration of each pre-training task: frames pi_0 was not trained on.
+    held_out = [bank.demos[c][0] for c in setting.pretrain]
+    prior = learner.pretrain(pretrain, held_out, seed)
     eval_specs = [
         EpisodeSpec(c, episode_seed(seed, "eval", c, i))
         for c in range(t)
         for i in range(cfg.eval_episodes)
     ]
-    mixed = learner.mixture(prior, adaptive=True)
+    tuned = learner.start(prior, adaptive=True)
     success, pool = _evaluate(
         rollouts,
-        PolicyActor(mixed, t),
+        learner.policy.actor(tuned),
         eval_specs,
         _pool_specs(seed, 0, 0, t, cfg.pool_rollouts),
         learner.timer,
@@ -620,7 +548,7 @@ def run_strategy(
     objective, adaptive = STRATEGIES[strategy]
     stream = 1 + list(STRATEGIES).index(strategy)
     start = time.perf_counter()
-    mixed = learner.mixture(setup.prior, adaptive)
+    tuned = learner.start(setup.prior, adaptive)
     counts = setup.pretrain_counts.copy()
     used = np.zeros(t, np.int64)
     ft_demos: list[Episode] = []
@@ -629,7 +557,7 @@ def run_strategy(
     selector_seconds = 0.0
     for rnd in range(cfg.rounds):
         arrays = learner.pool_arrays(
-            mixed, [*setup.pretrain, *ft_demos], pool_rollouts, seed=setup.seed * 1000 + rnd
+            tuned, [*setup.pretrain, *ft_demos], pool_rollouts, seed=setup.seed * 1000 + rnd
         )
         with learner.timer.stage("selector call"):
             call = time.perf_counter()
@@ -653,10 +581,10 @@ def run_strategy(
                 ft_demos.append(setup.bank.get(c, int(used[c])))
                 used[c] += 1
                 counts[c] += 1
-        learner.finetune(mixed, ft_demos, adaptive, seed=setup.seed * 1000 + rnd)
+        learner.finetune(tuned, ft_demos, adaptive, seed=setup.seed * 1000 + rnd)
         success, pool_rollouts = _evaluate(
             rollouts,
-            PolicyActor(mixed, t),
+            learner.policy.actor(tuned),
             setup.eval_specs,
             _pool_specs(setup.seed, stream, rnd + 1, t, cfg.pool_rollouts),
             learner.timer,
@@ -665,7 +593,7 @@ def run_strategy(
         per_task.append([float(v) for v in success])
         if on_round is not None:
             on_round()
-    alpha = torch.sigmoid(mixed.alpha_logit.detach()).numpy()
+    alpha = learner.policy.alpha(tuned)
     return RunResult(
         setting=setting.name,
         strategy=strategy,
@@ -686,17 +614,27 @@ def run_strategy(
 # The experiment: settings x seeds x strategies, checkpointed
 
 
-def run_key(setting: Setting, config: LoopConfig, seed: int, strategy: str) -> str:
-    """Return a stable key of one run: what it depends on, hashed (for resuming)."""
-    payload = json.dumps(
-        {
-            "setting": _jsonable(asdict(setting)),
-            "config": _jsonable(asdict(config)),
-            "seed": seed,
-            "strategy": strategy,
-        },
-        sort_keys=True,
-    )
+def run_key(
+    setting: Setting,
+    config: LoopConfig,
+    seed: int,
+    strategy: str,
+    policy: dict[str, Any] | None = None,
+) -> str:
+    """Return a stable key of one run: what it depends on, hashed (for resuming).
+
+    ``policy`` (the LeRobot policies' name and configuration) joins the key when given; the
+    MLP's key leaves it out, so checkpoints written before there was a choice still resume.
+    """
+    record: dict[str, Any] = {
+        "setting": _jsonable(asdict(setting)),
+        "config": _jsonable(asdict(config)),
+        "seed": seed,
+        "strategy": strategy,
+    }
+    if policy is not None:
+        record["policy"] = _jsonable(policy)
+    payload = json.dumps(record, sort_keys=True)
     return hashlib.sha256(payload.encode()).hexdigest()[:16]
 
 
@@ -756,8 +694,9 @@ def run_experiment(
     checkpoint: Path | None = None,
     progress: bool = True,
     classifier_samples: int = 30,
+    policy: str = "mlp",
 ) -> tuple[list[RunResult | dict[str, Any]], list[SettingReport]]:
-    """Run every (setting, seed, strategy) against the selector ``instance``.
+    """Run every (setting, seed, strategy) against the selector ``instance``, with ``policy``.
 
     Runs already in ``checkpoint`` (same key) are taken from it; each new run is appended to it
     as soon as it finishes. With ``instance=None`` nothing new runs: the result is what the
@@ -772,12 +711,14 @@ def run_experiment(
     """
     done = load_checkpoint(checkpoint) if checkpoint else {}
     total = len(settings) * len(seeds) * len(strategies)
+    policies = {s.name: make_policy(policy, s, config) for s in settings}
+    keyed = {s.name: None if policy == "mlp" else policies[s.name].describe() for s in settings}
     todo = [
         (s, seed, strategy)
         for s in settings
         for seed in seeds
         for strategy in strategies
-        if run_key(s, config, seed, strategy) not in done
+        if run_key(s, config, seed, strategy, keyed[s.name]) not in done
     ]
     if instance is None:
         print(f"summarizing: {total - len(todo)} of {total} runs found in {checkpoint}", flush=True)
@@ -796,11 +737,14 @@ def run_experiment(
     client_or_none = amf_selector.Client(instance, timeout=300.0) if instance else nullcontext()
     with client_or_none as client:
         for setting in settings:
-            learner = Learner(setting, config)
+            learner = Learner(setting, config, policies[setting.name])
             main_cpu = time.process_time()
             with Rollouts(setting.env, workers) as rollouts:
                 for seed in seeds:
-                    keys = {st: run_key(setting, config, seed, st) for st in strategies}
+                    keys = {
+                        st: run_key(setting, config, seed, st, keyed[setting.name])
+                        for st in strategies
+                    }
                     pending = [st for st in strategies if keys[st] not in done]
                     results += [done[keys[st]] for st in strategies if keys[st] in done]
                     if not pending or client is None:
@@ -1141,6 +1085,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                 workers=args.workers,
                 checkpoint=checkpoint,
                 progress=not args.quiet,
+                policy=args.policy,
             )
     except (FileNotFoundError, RuntimeError) as err:
         print(f"error: {err}", file=sys.stderr)

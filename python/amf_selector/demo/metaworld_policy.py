@@ -13,21 +13,35 @@ adaptive prior's negative log posterior). :class:`PolicyActor` runs a policy in 
 workers of :class:`~amf_selector.demo.metaworld_env.Rollouts`: the deterministic action, or a
 sample drawn from a generator seeded by the episode's seed, so a rollout does not depend on
 how many workers ran it.
+
+:class:`LoopPolicy` is what the fine-tuning loop (:mod:`~amf_selector.demo.metaworld`) asks of a
+policy family: pre-train ``pi_0``, start and fine-tune a policy from it, embed the pool, give
+the pool's trajectory log-likelihoods and an actor. :class:`MLPPolicy` is this module's
+(the MLP Gaussian with :class:`amf_selector.torch.AdaptivePrior`);
+:mod:`~amf_selector.demo.metaworld_lerobot` has LeRobot's ACT and Diffusion Policy.
 """
 
 from __future__ import annotations
 
+import copy
 import math
 from collections.abc import Callable, Sequence
-from typing import Any
+from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 import torch
 from torch import nn
 
-from .metaworld_env import StepFn
+from ..torch import AdaptivePrior, Embedder, GaussianNLL, trajectory_log_likelihoods
+from .metaworld_env import Actor, EnvConfig, Episode, StepFn, observe
 
-__all__ = ["GaussianMLP", "PolicyActor", "fit"]
+if TYPE_CHECKING:
+    from .metaworld import LoopConfig
+
+__all__ = ["NO_PRIOR_LOGIT", "GaussianMLP", "LoopPolicy", "MLPPolicy", "PolicyActor", "fit"]
+
+#: The alpha logit that makes the mixture pi_theta alone (sigmoid(1e4) == 1 in float32).
+NO_PRIOR_LOGIT = 1.0e4
 
 
 class GaussianMLP(nn.Module):
@@ -207,3 +221,224 @@ class PolicyActor:
     def __getstate__(self) -> dict[str, Any]:
         """Pickle the policy and the task count."""
         return {"policy": self.policy, "n_tasks": self.n_tasks}
+
+
+# ----------------------------------------------------------------------------------------------
+# The loop's view of a policy family
+
+
+class LoopPolicy(Protocol):
+    """What the fine-tuning loop needs of a policy family; the loop is written against this alone.
+
+    ``prior`` is whatever :meth:`pretrain` returns (the frozen ``pi_0`` and what goes with it,
+    e.g. a pre-processor), ``tuned`` whatever :meth:`start` returns (the policy being fine-tuned,
+    mixed with ``pi_0`` when the adaptive prior is on); the loop only passes them back.
+    """
+
+    #: ``--policy`` name.
+    name: str
+
+    def pretrain(self, demos: Sequence[Episode], held_out: Sequence[Episode], seed: int) -> Any:
+        """Behavioural cloning of a fresh policy on ``demos``; ``held_out`` are unseen demos."""
+        ...
+
+    def start(self, prior: Any, adaptive: bool) -> Any:
+        """Return a fresh policy to fine-tune from ``prior`` (its own copy of the weights)."""
+        ...
+
+    def finetune(self, tuned: Any, demos: Sequence[Episode], adaptive: bool, seed: int) -> None:
+        """Continue training ``tuned`` on the fine-tuning demonstrations so far."""
+        ...
+
+    def embeddings(
+        self, tuned: Any, trajectories: Sequence[Episode], stride: int, seed: int
+    ) -> np.ndarray:
+        """Embed every ``stride``-th state of each trajectory with every task, f32[T, S, d]."""
+        ...
+
+    def log_likelihoods(self, tuned: Any, trajectories: Sequence[Episode], seed: int) -> np.ndarray:
+        """Return ``traj_loglik[i, c]``, trajectory i re-paired with task c, f32[M, T]."""
+        ...
+
+    def actor(self, tuned: Any) -> Actor:
+        """Return the rollout actor of ``tuned``."""
+        ...
+
+    def alpha(self, tuned: Any) -> np.ndarray:
+        """Return the weight alpha(c) of ``pi_theta`` per task, f[T]."""
+        ...
+
+    def describe(self) -> dict[str, Any]:
+        """Return the policy's configuration (results.json; part of a run's key)."""
+        ...
+
+
+def episode_rows(episodes: Sequence[Episode], n_tasks: int) -> tuple[torch.Tensor, ...]:
+    """Training rows (policy input, task, action) of every step of ``episodes``."""
+    states = np.concatenate([e.states for e in episodes])
+    tasks = np.concatenate([np.full(e.length, e.task) for e in episodes])
+    actions = np.concatenate([e.actions for e in episodes])
+    obs = observe(states, tasks, n_tasks)
+    return (
+        torch.from_numpy(obs),
+        torch.from_numpy(tasks.astype(np.int64)),
+        torch.from_numpy(actions),
+    )
+
+
+def _padded(episodes: Sequence[Episode]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """States (M, L, S), actions (M, L, A) and the step mask (M, L) of ``episodes``, zero-padded."""
+    steps = max(e.length for e in episodes)
+    m, s, a = len(episodes), episodes[0].states.shape[1], episodes[0].actions.shape[1]
+    states, actions = np.zeros((m, steps, s), np.float32), np.zeros((m, steps, a), np.float32)
+    mask = np.zeros((m, steps), bool)
+    for i, e in enumerate(episodes):
+        states[i, : e.length], actions[i, : e.length], mask[i, : e.length] = e.states, e.actions, 1
+    return torch.from_numpy(states), torch.from_numpy(actions), torch.from_numpy(mask)
+
+
+class MLPPolicy:
+    """The MLP Gaussian (:class:`GaussianMLP`) with the adaptive prior, as the loop uses it.
+
+    ``prior`` is the pre-trained :class:`GaussianMLP`; ``tuned`` an
+    :class:`amf_selector.torch.AdaptivePrior` of a copy of it (alpha pinned at 1 without the
+    prior). Embeddings: the head's Gaussian NLL gradient (:class:`amf_selector.torch.Embedder`);
+    log-likelihoods: the mixture's (:func:`amf_selector.torch.trajectory_log_likelihoods`).
+
+    Parameters
+    ----------
+    env : EnvConfig
+        The environment (state size, tasks).
+    config : LoopConfig
+        The loop (sizes, steps, learning rates, the prior's alpha0 and strength, label).
+    """
+
+    name = "mlp"
+
+    def __init__(self, env: EnvConfig, config: LoopConfig) -> None:
+        self.env, self.config = env, config
+        self.n_tasks = env.n_tasks
+        self.gaussian = GaussianNLL()
+
+    def describe(self) -> dict[str, Any]:
+        """Return the MLP's sizes."""
+        return {"hidden": list(self.config.hidden), "head": "Gaussian [mean | log_std]"}
+
+    def pretrain(
+        self, demos: Sequence[Episode], held_out: Sequence[Episode], seed: int
+    ) -> GaussianMLP:
+        """Behavioural cloning of a fresh MLP on ``demos`` (``held_out`` is not needed)."""
+        cfg = self.config
+        torch.manual_seed(seed)
+        policy = GaussianMLP(self.env.obs_dim, hidden=cfg.hidden)
+        obs, _, actions = episode_rows(demos, self.n_tasks)
+        policy.set_normalizer(obs, self.env.state_dim)
+
+        def loss(rows: torch.Tensor) -> torch.Tensor:
+            return -self.gaussian.log_prob(policy(obs[rows]), actions[rows]).mean()
+
+        fit(
+            list(policy.parameters()),
+            loss,
+            obs.shape[0],
+            steps=cfg.pretrain_steps,
+            batch_size=cfg.minibatch,
+            lr=cfg.pretrain_lr,
+            seed=seed,
+        )
+        return policy.eval()
+
+    def start(self, prior: GaussianMLP, adaptive: bool) -> AdaptivePrior:
+        """Return ``pi_theta`` (a copy of ``prior``) mixed with ``prior``.
+
+        Without the adaptive prior alpha is pinned at 1 (``pi_theta`` alone) and not trained.
+        """
+        cfg = self.config
+        mixed = AdaptivePrior(
+            copy.deepcopy(prior),
+            self.n_tasks,
+            alpha0=cfg.alpha0,
+            strength=cfg.prior_strength,
+            prior=copy.deepcopy(prior),
+        )
+        if not adaptive:
+            with torch.no_grad():
+                mixed.alpha_logit.fill_(NO_PRIOR_LOGIT)
+            mixed.alpha_logit.requires_grad_(False)
+        return mixed.eval()
+
+    def finetune(
+        self, tuned: AdaptivePrior, demos: Sequence[Episode], adaptive: bool, seed: int
+    ) -> None:
+        """Continue training ``pi_theta`` (and alpha) on the fine-tuning demonstrations."""
+        cfg = self.config
+        obs, tasks, actions = episode_rows(demos, self.n_tasks)
+        theta = tuned.policy
+        if adaptive:
+
+            def loss(rows: torch.Tensor) -> torch.Tensor:
+                return tuned.loss(obs[rows], tasks[rows], actions[rows])
+
+            params: dict[str, Any] = {
+                "theta": list(theta.parameters()),
+                "alpha": [tuned.alpha_logit],
+            }
+            lr: dict[str, float] = {"theta": cfg.finetune_lr, "alpha": cfg.alpha_lr}
+        else:
+
+            def loss(rows: torch.Tensor) -> torch.Tensor:
+                return -self.gaussian.log_prob(theta(obs[rows]), actions[rows]).mean()
+
+            params, lr = {"theta": list(theta.parameters())}, {"theta": cfg.finetune_lr}
+        tuned.train()
+        fit(
+            params,
+            loss,
+            obs.shape[0],
+            steps=cfg.finetune_steps,
+            batch_size=cfg.minibatch,
+            lr=lr,
+            seed=seed,
+        )
+        tuned.eval()
+
+    def embeddings(
+        self, tuned: AdaptivePrior, trajectories: Sequence[Episode], stride: int, seed: int
+    ) -> np.ndarray:
+        """Embed by the head's loss gradient of ``pi_theta``, every ``stride``-th state."""
+        t = self.n_tasks
+        states = np.concatenate([e.states[::stride] for e in trajectories])
+        s = states.shape[0]
+        embedder = Embedder(tuned.policy, "head", label=self.config.label)
+        d = embedder.n_parameters
+        out = np.empty((t, s, d), np.float32)
+        obs = observe(states[None], np.arange(t)[:, None], t).reshape(t * s, -1)
+        embedder.write(
+            torch.from_numpy(obs),
+            out=out.reshape(t * s, d),
+            seed=seed if self.config.label == "sampled" else None,
+        )
+        return out
+
+    def log_likelihoods(
+        self, tuned: AdaptivePrior, trajectories: Sequence[Episode], seed: int
+    ) -> np.ndarray:
+        """Return the mixture's ``sum_t log pi(a_t | s_t, c)`` of every trajectory and task."""
+        t = self.n_tasks
+        padded_states, padded_actions, mask = _padded(trajectories)
+
+        def log_prob(x: torch.Tensor, c: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
+            codes = torch.nn.functional.one_hot(c, t).to(x.dtype)
+            return tuned.log_prob(torch.cat([x, codes], dim=1), c, a)
+
+        return trajectory_log_likelihoods(
+            log_prob, padded_states, padded_actions, n_tasks=t, mask=mask
+        ).numpy()
+
+    def actor(self, tuned: AdaptivePrior) -> PolicyActor:
+        """Return the mixture's actor (mode, or samples for stochastic episodes)."""
+        return PolicyActor(tuned, self.n_tasks)
+
+    def alpha(self, tuned: AdaptivePrior) -> np.ndarray:
+        """Return alpha(c) per task."""
+        return torch.sigmoid(tuned.alpha_logit.detach()).numpy()
