@@ -16,6 +16,13 @@ is pre-trained by behavioural cloning on expert demonstrations of only some of t
    ``pi = alpha(c) pi_theta + (1 - alpha(c)) pi_0`` (:class:`amf_selector.torch.AdaptivePrior`);
 5. success is measured on ``eval_episodes`` fixed episodes of every task.
 
+``--policy act`` or ``--policy diffusion`` runs the same loop with LeRobot's real ``ACTPolicy`` or
+``DiffusionPolicy`` (:mod:`~amf_selector.demo.metaworld_lerobot`: small, built offline, their own
+losses, embeddings by :mod:`amf_selector.lerobot`, the adaptive prior as
+``python/amf_selector/lerobot/README.md`` defines it for them) in a short configuration
+(:data:`POLICY_DEFAULTS`: 3 tasks, 1 seed, 4 rounds), to show the path works beyond the MLP.
+The loop sees a policy only through :class:`~amf_selector.demo.metaworld_policy.LoopPolicy`.
+
 Strategies (:data:`STRATEGIES`): ``amf``; ``uniform``; ``rebalance`` (fewest demonstrations
 first, counting the privileged pre-training counts); ``vtl`` (variance reduction); and
 ``amf-noprior`` (AMF, fine-tuning ``pi_theta`` alone). Every request goes to the real selector,
@@ -74,11 +81,15 @@ from .metaworld_env import (
 from .metaworld_policy import LoopPolicy, MLPPolicy
 
 __all__ = [
+    "POLICIES",
+    "POLICY_DEFAULTS",
     "STRATEGIES",
     "LoopConfig",
     "RunResult",
     "Setting",
     "main",
+    "make_policy",
+    "resolve_defaults",
     "run_experiment",
 ]
 
@@ -934,16 +945,60 @@ def _short(name: str) -> str:
 # Command line
 
 
+#: Defaults of the options that depend on ``--policy``: the MLP's (the paper's state-based
+#: protocol) and the short configuration of LeRobot's ACT and Diffusion Policy (3 tasks, 1 seed,
+#: 4 rounds: a demonstration that the path works, about 5 minutes on 2 cores, not a benchmark).
+POLICY_DEFAULTS: dict[str, dict[str, Any]] = {
+    "mlp": {
+        "tasks": "mt10",
+        "horizon": 150,
+        "seeds": DEFAULT_SEEDS,
+        "rounds": 20,
+        "pretrain_demos": 10,
+        "eval_episodes": 2,
+        "pretrain_steps": 3000,
+        "finetune_steps": 300,
+        "minibatch": 256,
+    },
+    "lerobot": {
+        "tasks": "reach,push,drawer-close",
+        "horizon": 100,
+        "seeds": 1,
+        "rounds": 4,
+        "pretrain_demos": 5,
+        "eval_episodes": 2,
+        "pretrain_steps": 600,
+        "finetune_steps": 60,
+        "minibatch": 64,
+    },
+}
+
+
+def _policy_defaults(policy: str) -> dict[str, Any]:
+    return POLICY_DEFAULTS["mlp" if policy == "mlp" else "lerobot"]
+
+
 def _parser() -> argparse.ArgumentParser:
     d = LoopConfig()
+    mlp, short = POLICY_DEFAULTS["mlp"], POLICY_DEFAULTS["lerobot"]
+
+    def both(name: str) -> str:
+        return f"(default {mlp[name]}; {short[name]} with --policy act or diffusion)"
+
     parser = argparse.ArgumentParser(
         prog="python -m amf_selector.demo.metaworld",
         description=(
-            "Active multi-task fine-tuning on Metaworld: a torch MLP Gaussian policy pre-trained "
-            "by behavioural cloning on some tasks, then one expert demonstration per round of "
-            "the task the real amf-selector picks (amf, uniform, rebalance with privileged "
-            "counts, vtl, amf without the adaptive prior). Writes DIR/results.json, "
-            "DIR/success.png and DIR/runs.jsonl (resumable) and prints the AUC table."
+            "Active multi-task fine-tuning on Metaworld: a policy pre-trained by behavioural "
+            "cloning on some tasks, then one expert demonstration per round of the task the "
+            "real amf-selector picks (amf, uniform, rebalance with privileged counts, vtl, amf "
+            "without the adaptive prior). --policy mlp (default): a torch MLP Gaussian with the "
+            "adaptive prior. --policy act / diffusion: LeRobot's real ACTPolicy / "
+            "DiffusionPolicy, small and built offline, in a short configuration (the defaults "
+            "marked 'with --policy act or diffusion'); ACT's prior is a Laplace mixture with "
+            "alpha learned, Diffusion's a mixture in sampling with alpha fixed by each task's "
+            "demonstration count (not learned: its likelihood is only a bound); amf-noprior "
+            "pins alpha at 1 for all three. Writes DIR/results.json, DIR/success.png and "
+            "DIR/runs.jsonl (resumable) and prints the AUC table."
         ),
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
@@ -953,13 +1008,19 @@ def _parser() -> argparse.ArgumentParser:
         "--full",
         action="store_true",
         help=f"the full configuration: both task sets, mismatch and no mismatch, {FULL_SEEDS} "
-        "seeds (hours; resumable)",
+        "seeds (hours; resumable; --policy mlp only)",
+    )
+    add(
+        "--policy",
+        choices=POLICIES,
+        default="mlp",
+        help="the fine-tuned policy: the MLP Gaussian, or LeRobot's ACT or Diffusion Policy",
     )
     add(
         "--tasks",
-        default="mt10",
+        default=None,
         help=f"a task set ({', '.join(TASK_SETS)}) or comma-separated Metaworld task names "
-        "(with or without -v3)",
+        f"(with or without -v3) {both('tasks')}",
     )
     add(
         "--pretrain-tasks",
@@ -967,28 +1028,48 @@ def _parser() -> argparse.ArgumentParser:
         help="tasks seen in pre-training: half (the first T//2), all (no mismatch), or names",
     )
     add("--goal", choices=("observed", "fixed"), help="goal mode (default: per task set)")
-    add("--horizon", type=int, default=150, help="steps per episode (at most)")
-    add(
-        "--seeds",
-        type=int,
-        default=None,
-        help=f"seeds (default {DEFAULT_SEEDS}; --full {FULL_SEEDS})",
-    )
+    add("--horizon", type=int, default=None, help=f"steps per episode (at most) {both('horizon')}")
+    add("--seeds", type=int, default=None, help=f"seeds {both('seeds')}; --full {FULL_SEEDS}")
     add("--first-seed", type=int, default=0, help="seeds are first-seed, first-seed+1, ...")
-    add("--rounds", type=int, default=d.rounds, help="fine-tuning rounds R")
+    add("--rounds", type=int, default=None, help=f"fine-tuning rounds R {both('rounds')}")
     add("--batch-size", type=int, default=d.batch_size, help="demonstrations per round B")
     add(
         "--strategies",
         default=",".join(STRATEGIES),
         help=f"comma-separated, from {', '.join(STRATEGIES)}",
     )
-    add("--policy", choices=("mlp",), default="mlp", help="the fine-tuned policy")
-    add("--pretrain-demos", type=int, default=d.pretrain_demos, help="demos per pre-training task")
-    add("--eval-episodes", type=int, default=d.eval_episodes, help="evaluation episodes per task")
+    add(
+        "--pretrain-demos",
+        type=int,
+        default=None,
+        help=f"demos per pre-training task {both('pretrain_demos')}",
+    )
+    add(
+        "--eval-episodes",
+        type=int,
+        default=None,
+        help=f"evaluation episodes per task {both('eval_episodes')}",
+    )
     add("--pool-rollouts", type=int, default=d.pool_rollouts, help="sampled rollouts per task")
-    add("--pretrain-steps", type=int, default=d.pretrain_steps, help="Adam steps of pre-training")
-    add("--finetune-steps", type=int, default=d.finetune_steps, help="Adam steps per round")
-    add("--hidden", default=",".join(map(str, d.hidden)), help="hidden widths of the MLP")
+    add(
+        "--pretrain-steps",
+        type=int,
+        default=None,
+        help=f"Adam steps of pre-training {both('pretrain_steps')}",
+    )
+    add(
+        "--finetune-steps",
+        type=int,
+        default=None,
+        help=f"Adam steps per round {both('finetune_steps')}",
+    )
+    add("--minibatch", type=int, default=None, help=f"rows per Adam step {both('minibatch')}")
+    add(
+        "--hidden",
+        default=None,
+        help=f"hidden widths of the MLP (default {','.join(map(str, d.hidden))}; --policy mlp "
+        "only: ACT's and Diffusion's sizes are their short configuration's)",
+    )
     add("--state-stride", type=int, default=d.state_stride, help="embed every n-th state")
     add(
         "--max-proxies",
@@ -998,7 +1079,12 @@ def _parser() -> argparse.ArgumentParser:
     )
     add("--noise-var", type=float, default=d.noise_var, help="rho^2")
     add("--temperature", type=float, default=d.temperature, help="tempering of importance weights")
-    add("--label", choices=("expected", "sampled"), default=d.label, help="embedding label")
+    add(
+        "--label",
+        choices=("expected", "sampled"),
+        default=d.label,
+        help="embedding label (mlp and act; Diffusion's embedding has none)",
+    )
     add("--workers", type=int, default=2, help="rollout worker processes (0: this process)")
     add("--threads", type=int, default=1, help="torch threads of this process")
     add("--instance", default=None, help="instance of a running `amf-selector serve`")
@@ -1014,8 +1100,38 @@ def _parser() -> argparse.ArgumentParser:
     return parser
 
 
+def resolve_defaults(args: argparse.Namespace) -> argparse.Namespace:
+    """Fill the options left unset with ``--policy``'s defaults (:data:`POLICY_DEFAULTS`).
+
+    Raises
+    ------
+    ValueError
+        Naming an option that does not apply to the policy: ``--hidden`` (the MLP's widths) or
+        ``--full`` (the MLP's full protocol) with ``--policy act`` or ``diffusion``.
+    """
+    if args.policy != "mlp":
+        if args.hidden is not None:
+            raise ValueError(
+                f"--hidden sets the MLP's widths; it does not apply to --policy {args.policy}, "
+                "whose sizes are its short configuration's (results.json records them)"
+            )
+        if args.full:
+            raise ValueError(
+                f"--full is the MLP's full protocol (hours); it does not apply to --policy "
+                f"{args.policy}: set --tasks, --seeds and --rounds for a longer run"
+            )
+    out = argparse.Namespace(**vars(args))
+    if out.seeds is None and out.full:
+        out.seeds = FULL_SEEDS
+    for name, value in _policy_defaults(args.policy).items():
+        if getattr(out, name) is None:
+            setattr(out, name, value)
+    return out
+
+
 def settings_from_args(args: argparse.Namespace) -> list[Setting]:
     """Return the settings of a command line: ``--full`` gives four, else one."""
+    args = resolve_defaults(args)  # idempotent: the options --policy decides, filled in
     if args.full:
         return [
             make_setting(tasks, pretrain, args.horizon, None)
@@ -1034,8 +1150,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     if unknown or not strategies:
         parser.error(f"--strategies: unknown {unknown}; known are {', '.join(STRATEGIES)}")
     try:
+        args = resolve_defaults(args)
         settings = settings_from_args(args)
-        hidden = tuple(int(h) for h in args.hidden.split(","))
+        if args.policy != "mlp":
+            hidden: tuple[int, ...] = ()  # no MLP in this run: recorded as none
+        elif args.hidden is not None:
+            hidden = tuple(int(h) for h in args.hidden.split(","))
+        else:
+            hidden = LoopConfig.hidden
         config = LoopConfig(
             rounds=args.rounds,
             batch_size=args.batch_size,
@@ -1043,6 +1165,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             hidden=hidden,
             pretrain_steps=args.pretrain_steps,
             finetune_steps=args.finetune_steps,
+            minibatch=args.minibatch,
             eval_episodes=args.eval_episodes,
             pool_rollouts=args.pool_rollouts,
             state_stride=args.state_stride,
@@ -1051,9 +1174,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             temperature=args.temperature,
             label=args.label,
         )
+        policy_config = make_policy(args.policy, settings[0], config).describe()
     except ValueError as err:
         parser.error(str(err))
-    n_seeds = args.seeds if args.seeds is not None else FULL_SEEDS if args.full else DEFAULT_SEEDS
+    n_seeds = args.seeds
     if n_seeds < 1:
         parser.error("--seeds must be >= 1")
     if args.workers < 0 or args.threads < 1:
@@ -1103,6 +1227,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             "seeds": seeds,
             "strategies": strategies,
             "policy": args.policy,
+            "policy_config": policy_config,
             "workers": args.workers,
             "auc": "mean multi-task success after rounds 1..R",
             "command": " ".join(["python -m amf_selector.demo.metaworld", *(argv or sys.argv[1:])]),
