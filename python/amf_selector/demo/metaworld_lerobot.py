@@ -45,10 +45,17 @@ fine-tuning demonstrations.
 ``expected`` by default) and :class:`amf_selector.lerobot.DiffusionEmbedder` (the denoising
 loss's gradient at each state's own chunk of the trajectory's actions, ``K = 8`` stratified
 timesteps), every ``state_stride``-th state paired with every task (the same draws for every
-task). Trajectory log-likelihoods (:func:`amf_selector.lerobot.episode_log_likelihoods`): the
-mixture of the components' per-frame Laplace log-likelihoods of the action taken (ACT,
-``log_prob(steps=1)``) or of their per-step ELBOs (Diffusion, ``DiffusionEmbedder.log_prob``: a
-bound, tempered by the request's ``temperature``).
+task). Importance weights: for ACT, the trajectory log-likelihoods
+(:func:`amf_selector.lerobot.episode_log_likelihoods`) of the mixture of the components'
+per-frame Laplace log-likelihoods of the action taken (``log_prob(steps=1)``). Diffusion Policy
+has no tractable likelihood and the lerobot README's two choices are its ELBO, tempered, or no
+importance weights; the demo leaves them out (``traj_loglik`` all zero: every trajectory
+re-paired with a task weighs the same), because the ELBO of a policy pre-trained on some tasks
+is not informative on the others: measured on this short configuration after pre-training on
+reach, trajectory ELBOs differ between tasks by hundreds to thousands of nats, with push's own
+demonstrations scored higher under reach's task code than under push's, so at the request's
+temperature (0.02) every task's weights fall on one trajectory (an effective sample size of
+1.0-1.3).
 
 **Rollouts.** An episode acts with one component (the one of the larger weight; for the pool's
 sampled episodes drawn with probability alpha(c)) through LeRobot's ``select_action`` and its
@@ -327,7 +334,7 @@ class LeRobotLoopPolicy:
             out["embedding"] = (
                 f"DiffusionEmbedder, {DIFFUSION_TIMESTEPS_PER_ROW} stratified timesteps per row"
             )
-            out["log_likelihood"] = "per-step ELBO (DiffusionEmbedder.log_prob), a bound"
+            out["log_likelihood"] = "none: importance weights left out (traj_loglik = 0)"
         return out
 
     # ------------------------------------------------------------------------------------------
@@ -471,19 +478,20 @@ class LeRobotLoopPolicy:
     def log_likelihoods(
         self, tuned: Tuned, trajectories: Sequence[Episode], seed: int
     ) -> np.ndarray:
-        """Return the mixture's per-frame log-likelihoods summed per trajectory, every task."""
+        """Return the mixture's per-frame log-likelihoods summed per trajectory, every task.
+
+        ACT only; Diffusion's are all zero (no importance weights: module docstring).
+        """
+        if self.name == "diffusion":
+            return np.zeros((len(trajectories), self.n_tasks), np.float32)
         mixture, pretrained = tuned.mixture, tuned.pretrained
         config = mixture.policy.config
         components = [mixture.policy, mixture.prior] if tuned.adaptive else [mixture.policy]
-        embedders = [self._embedder(p) for p in components]
-
-        def component(embedder: Any, batch: dict[str, torch.Tensor]) -> torch.Tensor:
-            if isinstance(embedder, DiffusionEmbedder):
-                return embedder.log_prob(batch, seed=seed)
-            return embedder.log_prob(batch, scale=float(pretrained.scale or 1.0), steps=1)
+        embedders = [ACTEmbedder(p) for p in components]
+        scale = float(pretrained.scale or 1.0)
 
         def log_prob(batch: dict[str, torch.Tensor]) -> torch.Tensor:
-            logp = [component(e, batch) for e in embedders]
+            logp = [e.log_prob(batch, scale=scale, steps=1) for e in embedders]
             if len(logp) == 1:  # alpha pinned at 1: pi_theta's own
                 return logp[0]
             return mixture.mix(batch[TASK], logp[0], logp[1])
