@@ -978,6 +978,15 @@ def _policy_defaults(policy: str) -> dict[str, Any]:
     return POLICY_DEFAULTS["mlp" if policy == "mlp" else "lerobot"]
 
 
+class _Help(argparse.ArgumentDefaultsHelpFormatter):
+    """Defaults in the help, except ``None`` (the help text says what an unset option means)."""
+
+    def _get_help_string(self, action: argparse.Action) -> str | None:
+        if action.default is None:
+            return action.help
+        return super()._get_help_string(action)
+
+
 def _parser() -> argparse.ArgumentParser:
     d = LoopConfig()
     mlp, short = POLICY_DEFAULTS["mlp"], POLICY_DEFAULTS["lerobot"]
@@ -996,11 +1005,13 @@ def _parser() -> argparse.ArgumentParser:
             "DiffusionPolicy, small and built offline, in a short configuration (the defaults "
             "marked 'with --policy act or diffusion'); ACT's prior is a Laplace mixture with "
             "alpha learned, Diffusion's a mixture in sampling with alpha fixed by each task's "
-            "demonstration count (not learned: its likelihood is only a bound); amf-noprior "
+            "demonstration count (not learned: its likelihood is only a bound) and no importance "
+            "weights (its ELBO is uninformative across tasks here: README, Metaworld section); "
+            "amf-noprior "
             "pins alpha at 1 for all three. Writes DIR/results.json, DIR/success.png and "
             "DIR/runs.jsonl (resumable) and prints the AUC table."
         ),
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        formatter_class=_Help,
     )
     add = parser.add_argument
     add("--out", required=True, type=Path, metavar="DIR", help="output directory")

@@ -71,7 +71,7 @@ from __future__ import annotations
 
 import copy
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -513,10 +513,12 @@ class LeRobotLoopPolicy:
 
     def actor(self, tuned: Tuned) -> LeRobotActor:
         """Return the rollout actor of ``tuned``."""
+        prior = tuned.mixture.prior
         return LeRobotActor(
             tuned.mixture.policy,
-            tuned.mixture.prior,
-            tuned.pretrained,
+            prior,
+            # The frozen pi_0 under both names: pickled once to the workers, not twice.
+            replace(tuned.pretrained, policy=prior),
             self.alpha(tuned),
             self.n_tasks,
         )
