@@ -40,6 +40,12 @@ pub enum OfflineError {
         path: String,
         source: std::io::Error,
     },
+    #[error("cannot map {bytes} bytes of memory for the arrays of {path}: {source}")]
+    Memory {
+        path: String,
+        bytes: usize,
+        source: std::io::Error,
+    },
 }
 
 /// Array fields of every kind in the canonical section order, with their wire dtype.
@@ -436,8 +442,12 @@ pub fn rank_file_timed(
         }
         .into());
     }
-    let mut payload = vec![0u64; end.div_ceil(8).max(1)];
-    let bytes: &mut [u8] = bytemuck::cast_slice_mut(&mut payload);
+    let mut payload = populated_buffer(end).map_err(|source| OfflineError::Memory {
+        path: input.display().to_string(),
+        bytes: end,
+        source,
+    })?;
+    let bytes: &mut [u8] = &mut payload[..];
     let mut sections = [<SectionEntry as bytemuck::Zeroable>::zeroed(); MAX_SECTIONS];
     for (slot, section) in slots.iter().zip(sections.iter_mut()) {
         let dst = &mut bytes[slot.offset..slot.offset + slot.nbytes];
@@ -497,7 +507,7 @@ pub fn rank_file_timed(
     header.sections = sections;
     header.n_sections = slots.len() as u32;
     let read_us = started.elapsed().as_secs_f64() * 1e6;
-    let answer = answer_request_guarded(&header, bytemuck::cast_slice(&payload), config)?;
+    let answer = answer_request_guarded(&header, bytemuck::cast_slice(&payload[..]), config)?;
     let t = &answer.outcome.timings;
     let timings = FileTimings {
         read_us,
@@ -505,6 +515,20 @@ pub fn rank_file_timed(
         compute_us: t.compute_us,
     };
     Ok((answer, timings))
+}
+
+/// A zeroed, page-aligned buffer of at least `len` bytes (a whole number of u64 words), its
+/// pages populated by the kernel when it is mapped.
+///
+/// Reading a 22 MB request into fresh heap memory spent most of its time in page faults, one
+/// per 4 KiB page as the kernel copied into it (18 ms of 20 on a 2-vCPU VM; prefaulted, the
+/// copy itself takes 2.6 ms). `MAP_POPULATE` builds the same pages in one system call, about
+/// half the cost (measured in `benches/offline_rank.py`, see the README's offline table).
+fn populated_buffer(len: usize) -> std::io::Result<memmap2::MmapMut> {
+    memmap2::MmapOptions::new()
+        .len(len.next_multiple_of(8).max(8))
+        .populate()
+        .map_anon()
 }
 
 /// Writes `outcome` as pretty JSON to `output`.
