@@ -128,8 +128,13 @@ def main() -> None:
         rank = [str(args.binary), "rank", "--input", str(npz), "--output", str(out), "--timings"]
         base = None
         if args.baseline_binary is not None:
-            base = [str(args.baseline_binary), *rank[1:-1]]
-            timed(base)
+            # With --timings where the baseline has it (its phases beside this build's).
+            base = [str(args.baseline_binary), *rank[1:]]
+            try:
+                timed(base)
+            except SystemExit:
+                base = base[:-1]
+                timed(base)
         timed(rank)  # warm-up: the file and the binaries into the page cache
         for _ in range(args.repeats):
             version_s.append(timed([str(args.binary), "--version"])[0])
@@ -142,17 +147,20 @@ def main() -> None:
             runs.append(run)
             picks = json.loads(out.read_text())["picks"]
             if base is not None:
-                b_wall, b_cpu, _ = timed(base)
+                b_wall, b_cpu, b_err = timed(base)
                 answer = json.loads(out.read_text())
                 b_compute = answer["timings"]["compute_us"] / 1e6
-                baseline.append(
-                    {
-                        "wall": b_wall,
-                        "cpu": b_cpu,
-                        "compute": b_compute,
-                        "beyond_compute": b_wall - b_compute,
-                    }
-                )
+                b_run = {
+                    "wall": b_wall,
+                    "cpu": b_cpu,
+                    "compute": b_compute,
+                    "beyond_compute": b_wall - b_compute,
+                }
+                if base[-1] == "--timings":
+                    b_phases = json.loads(b_err.strip().splitlines()[-1])
+                    for key in ("read_us", "validate_us", "write_us", "main_us"):
+                        b_run[key.removesuffix("_us")] = b_phases[key] / 1e6
+                baseline.append(b_run)
                 baseline_picks = answer["picks"]
             print(
                 f"  wall {wall * 1e3:.1f} ms, compute {run['compute_us'] * 1e3:.1f} ms, beyond "
@@ -228,8 +236,9 @@ def main() -> None:
         print(f"| {label} | {summary[key] * 1e3:.1f} |")
     if base_summary is not None:
         print(f"\nbaseline {args.baseline_binary}:")
-        for key in ("wall", "compute", "beyond_compute", "cpu"):
-            print(f"| baseline {key} | {base_summary[key] * 1e3:.1f} |")
+        for key in ("wall", "compute", "beyond_compute", "read", "validate", "write", "cpu"):
+            if key in base_summary:
+                print(f"| baseline {key} | {base_summary[key] * 1e3:.1f} |")
         if baseline_picks != picks:
             sys.exit("the baseline picked differently")
 
