@@ -98,13 +98,7 @@ def act_policy(
         Any ``ACTConfig`` field; :data:`SMALL_ACT` fills the sizes not given,
         ``pretrained_backbone_weights`` defaults to ``None`` and ``device`` to ``"cpu"``.
     """
-    torch.manual_seed(int(seed))
-    config = ACTConfig(
-        input_features=input_features,
-        output_features=output_features,
-        **{**SMALL_ACT, **_OFFLINE, **options},
-    )
-    return ACTPolicy(config).eval()
+    return _build(ACTPolicy, ACTConfig, SMALL_ACT, input_features, output_features, seed, options)
 
 
 def diffusion_policy(
@@ -126,10 +120,31 @@ def diffusion_policy(
         Any ``DiffusionConfig`` field; :data:`SMALL_DIFFUSION` fills the sizes not given,
         ``pretrained_backbone_weights`` defaults to ``None`` and ``device`` to ``"cpu"``.
     """
+    return _build(
+        DiffusionPolicy,
+        DiffusionConfig,
+        SMALL_DIFFUSION,
+        input_features,
+        output_features,
+        seed,
+        options,
+    )
+
+
+def _build(
+    policy_cls: Any,
+    config_cls: Any,
+    sizes: dict[str, Any],
+    input_features: dict[str, PolicyFeature],
+    output_features: dict[str, PolicyFeature],
+    seed: int,
+    options: dict[str, Any],
+) -> Any:
+    """Seed torch, build ``config_cls`` from ``sizes``, the offline defaults and ``options``."""
     torch.manual_seed(int(seed))
-    config = DiffusionConfig(
+    config = config_cls(
         input_features=input_features,
         output_features=output_features,
-        **{**SMALL_DIFFUSION, **_OFFLINE, **options},
+        **{**sizes, **_OFFLINE, **options},
     )
-    return DiffusionPolicy(config).eval()
+    return policy_cls(config).eval()
