@@ -163,16 +163,21 @@ class Selector:
         Instance name.
     config : Path or None, optional
         A TOML configuration (``--config``).
+    log : Path or None, optional
+        Where the selector's log (its standard error) goes; discarded by default.
     """
 
-    def __init__(self, binary: Path, instance: str, config: Path | None = None) -> None:
+    def __init__(
+        self, binary: Path, instance: str, config: Path | None = None, log: Path | None = None
+    ) -> None:
         cmd = [str(binary), "serve", "--instance", instance]
         if config is not None:
             cmd += ["--config", str(config)]
         self.instance = instance
-        self.proc = subprocess.Popen(
-            cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True
-        )
+        stderr = subprocess.DEVNULL if log is None else log.open("w")
+        self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=stderr, text=True)
+        if log is not None:
+            stderr.close()  # the child holds its own descriptor
         assert self.proc.stdout is not None
         line = self.proc.stdout.readline()
         if not line.startswith("ready"):

@@ -70,7 +70,8 @@ def serve_and_time(
     with tempfile.TemporaryDirectory() as tmp:
         config = Path(tmp) / "selector.toml"
         config.write_text(limits + config_text)
-        with h.Selector(binary, f"bench-gpu-{tag}-{os.getpid()}", config) as selector:
+        log = Path(tmp) / "selector.log"
+        with h.Selector(binary, f"bench-gpu-{tag}-{os.getpid()}", config, log=log) as selector:
             with amf_selector.Client(
                 selector.instance, timeout=3600.0, max_request_bytes=req_bytes + (1 << 20)
             ) as client:
@@ -111,6 +112,12 @@ def serve_and_time(
                         f"load {h.load_average()}",
                         file=sys.stderr,
                     )
+        # Why a configured GPU was not used: the selector's warnings say it.
+        warnings = [
+            line for line in log.read_text().splitlines() if "WARN" in line or "ERROR" in line
+        ]
+        if any(run["device_fallback"] != "none" for run in runs) and warnings:
+            print(f"[{tag}] selector log:", *warnings[-5:], sep="\n  ", file=sys.stderr)
     timed = runs[1:]
     return dict(
         label=tag,

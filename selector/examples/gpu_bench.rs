@@ -186,6 +186,13 @@ fn phases(p: &Profile) -> Value {
 }
 
 fn main() {
+    // Why a GPU ranking fell back to the CPU is in the backend's `warn` logs (RUST_LOG overrides).
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("amf_selector=warn"));
+    let _ = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .try_init();
     let args = parse_args();
     let gpu_opts = GpuOptions {
         device: Device::Cuda,

@@ -1917,6 +1917,12 @@ fn run_gpu(req: &Req, path: &Path, label: &str) -> RankOutcome {
 }
 
 fn require_gpu() {
+    // The backend says why a GPU ranking fell back to the CPU only in its `warn` logs: print
+    // them (to the test's output) so that a failure below names its cause.
+    let _ = tracing_subscriber::fmt()
+        .with_env_filter(tracing_subscriber::EnvFilter::new("amf_selector=warn"))
+        .with_test_writer()
+        .try_init();
     if let Err(e) = backend::init(&gpu_options(GpuPrecision::F32).gpu) {
         panic!("this test needs a usable NVIDIA GPU: {e}");
     }

@@ -83,8 +83,11 @@ def test_close_waits_for_the_copy_in_flight_when_the_producer_fails(client, tiny
         assert np.isnan(out[200:]).all()
 
 
-def test_plain_numpy_out_falls_back_with_one_log_line(caplog):
+def test_plain_numpy_out_falls_back_with_one_log_line(caplog, monkeypatch):
     caplog.set_level(logging.WARNING, logger="amf_selector.gpu")
+    # Once per process: start from a process that has logged nothing (on a GPU machine the
+    # torch tests before this file log the same reason).
+    monkeypatch.setattr("amf_selector.gpu.segments._logged_reasons", set())
     rows = np.ones((4, 8), np.float32)
     for _ in range(2):
         out = np.zeros((4, 8), np.float32)
@@ -135,7 +138,9 @@ def test_rows_on_the_cpu_are_copied_plainly_without_a_log_line(caplog):
     caplog.set_level(logging.WARNING, logger="amf_selector.gpu")
     out = np.zeros((3, 2), np.float32)
     copy = PinnedCopy(out)
-    copy(0, 3, jnp.ones((4, 2)))  # a padded chunk of a JAX CPU array
+    # A padded chunk of a JAX array on the CPU (explicitly: on a GPU machine JAX's default
+    # device is the GPU).
+    copy(0, 3, jax.device_put(jnp.ones((4, 2)), jax.devices("cpu")[0]))
     copy.close()
     assert copy.mode == "plain" and "not on a CUDA device" in copy.fallback_reason
     np.testing.assert_array_equal(out, np.ones((3, 2)))

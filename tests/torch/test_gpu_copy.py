@@ -153,6 +153,7 @@ def test_a_segment_replaced_at_the_same_addresses_gets_the_copies_not_the_old_pa
     try:
         for round_ in range(3):
             shm = SharedFile(8 << 20, width=1024)
+            copy = None
             try:
                 shm.view.fill(POISON)
                 copy = PinnedCopy(shm.view, segments=segments, binding=binding)
@@ -161,6 +162,7 @@ def test_a_segment_replaced_at_the_same_addresses_gets_the_copies_not_the_old_pa
                 assert copy.mode == "pinned", copy.fallback_reason
                 np.testing.assert_array_equal(shm.view, (rows + round_).cpu().numpy())
             finally:
+                del copy  # it holds a view of the mapping, which cannot close while exported
                 shm.close()  # unmapped behind the registry's back
         # each round's stale registration was dropped before the next registered its own
         assert len(binding.registrar.registered) == 3
