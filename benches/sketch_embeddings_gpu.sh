@@ -32,11 +32,9 @@ pack)
     ;;
 run)
     out=${2:?usage: bash benches/sketch_embeddings_gpu.sh run OUT_DIR}
-    [ -f "$pack" ] || { echo "no $pack: run 'pack' where there is network, and carry it" >&2; exit 2; }
-    site=$(mktemp -d)
-    tar -xJf "$pack" -C "$site"
-    machine_site=$(python -c 'import site; print(site.getsitepackages()[0])')
-    export PYTHONPATH="python:$machine_site:$site" HF_HUB_OFFLINE=1 PYTHONUNBUFFERED=1
+    source benches/_gpu_site.sh
+    use_gpu_site "$pack" python
+    export PYTHONUNBUFFERED=1
     python -c 'import torch; assert torch.cuda.is_available(), "no CUDA device"; print(torch.__version__, torch.cuda.get_device_name(0))'
     mkdir -p "$out"
     python benches/sketch_embeddings.py --device cuda --rows 64 --repeats 3 \
