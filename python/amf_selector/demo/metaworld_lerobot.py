@@ -87,7 +87,7 @@ from ..lerobot import (
 )
 from ..torch import L1, AdaptivePrior
 from .metaworld_env import ACTION_DIM, EnvConfig, Episode, StepFn
-from .metaworld_policy import NO_PRIOR_LOGIT, fit
+from .metaworld_policy import fit, mixture_alpha, start_mixture
 
 if TYPE_CHECKING:
     from .metaworld import LoopConfig
@@ -406,19 +406,11 @@ class LeRobotLoopPolicy:
 
     def start(self, prior: Pretrained, adaptive: bool) -> Tuned:
         """Return ``pi_theta`` (a copy of ``pi_0``) mixed with a frozen copy of ``pi_0``."""
-        mixture = AdaptivePrior(
-            copy.deepcopy(prior.policy),
-            self.n_tasks,
-            alpha0=self.config.alpha0,
-            strength=self.config.prior_strength,
-            prior=copy.deepcopy(prior.policy),
+        # Diffusion's alpha is set from counts, not learned.
+        mixture = start_mixture(
+            prior.policy, self.n_tasks, self.config, adaptive, learn_alpha=self.name == "act"
         )
-        if not adaptive or self.name == "diffusion":  # Diffusion's alpha is set, not learned
-            mixture.alpha_logit.requires_grad_(False)
-        if not adaptive:
-            with torch.no_grad():
-                mixture.alpha_logit.fill_(NO_PRIOR_LOGIT)
-        return Tuned(mixture.eval(), prior, adaptive)
+        return Tuned(mixture, prior, adaptive)
 
     def finetune(self, tuned: Tuned, demos: Sequence[Episode], adaptive: bool, seed: int) -> None:
         """Fine-tune ``pi_theta`` on the fine-tuning demonstrations (and set or learn alpha)."""
@@ -525,7 +517,7 @@ class LeRobotLoopPolicy:
 
     def alpha(self, tuned: Tuned) -> np.ndarray:
         """Return alpha(c) per task."""
-        return torch.sigmoid(tuned.mixture.alpha_logit.detach()).numpy()
+        return mixture_alpha(tuned.mixture)
 
 
 def _take(batch: dict[str, torch.Tensor], rows: torch.Tensor) -> dict[str, torch.Tensor]:

@@ -38,7 +38,16 @@ from .metaworld_env import Actor, EnvConfig, Episode, StepFn, observe
 if TYPE_CHECKING:
     from .metaworld import LoopConfig
 
-__all__ = ["NO_PRIOR_LOGIT", "GaussianMLP", "LoopPolicy", "MLPPolicy", "PolicyActor", "fit"]
+__all__ = [
+    "NO_PRIOR_LOGIT",
+    "GaussianMLP",
+    "LoopPolicy",
+    "MLPPolicy",
+    "PolicyActor",
+    "fit",
+    "mixture_alpha",
+    "start_mixture",
+]
 
 #: The alpha logit that makes the mixture pi_theta alone (sigmoid(1e4) == 1 in float32).
 NO_PRIOR_LOGIT = 1.0e4
@@ -297,6 +306,34 @@ def _padded(episodes: Sequence[Episode]) -> tuple[torch.Tensor, torch.Tensor, to
     return torch.from_numpy(states), torch.from_numpy(actions), torch.from_numpy(mask)
 
 
+def start_mixture(
+    prior: nn.Module, n_tasks: int, config: LoopConfig, adaptive: bool, learn_alpha: bool = True
+) -> AdaptivePrior:
+    """Return ``pi_theta`` (a copy of ``prior``) mixed with a frozen copy of it, in eval mode.
+
+    Without the adaptive prior alpha is pinned at 1 (``pi_theta`` alone); alpha is trained only
+    when ``adaptive`` and ``learn_alpha`` (a policy may set it otherwise, e.g. from counts).
+    """
+    mixture = AdaptivePrior(
+        copy.deepcopy(prior),
+        n_tasks,
+        alpha0=config.alpha0,
+        strength=config.prior_strength,
+        prior=copy.deepcopy(prior),
+    )
+    if not adaptive:
+        with torch.no_grad():
+            mixture.alpha_logit.fill_(NO_PRIOR_LOGIT)
+    if not (adaptive and learn_alpha):
+        mixture.alpha_logit.requires_grad_(False)
+    return mixture.eval()
+
+
+def mixture_alpha(mixture: AdaptivePrior) -> np.ndarray:
+    """Return alpha(c), the weight of ``pi_theta`` per task."""
+    return torch.sigmoid(mixture.alpha_logit.detach()).numpy()
+
+
 class MLPPolicy:
     """The MLP Gaussian (:class:`GaussianMLP`) with the adaptive prior, as the loop uses it.
 
@@ -353,19 +390,7 @@ class MLPPolicy:
 
         Without the adaptive prior alpha is pinned at 1 (``pi_theta`` alone) and not trained.
         """
-        cfg = self.config
-        mixed = AdaptivePrior(
-            copy.deepcopy(prior),
-            self.n_tasks,
-            alpha0=cfg.alpha0,
-            strength=cfg.prior_strength,
-            prior=copy.deepcopy(prior),
-        )
-        if not adaptive:
-            with torch.no_grad():
-                mixed.alpha_logit.fill_(NO_PRIOR_LOGIT)
-            mixed.alpha_logit.requires_grad_(False)
-        return mixed.eval()
+        return start_mixture(prior, self.n_tasks, self.config, adaptive)
 
     def finetune(
         self, tuned: AdaptivePrior, demos: Sequence[Episode], adaptive: bool, seed: int
@@ -441,4 +466,4 @@ class MLPPolicy:
 
     def alpha(self, tuned: AdaptivePrior) -> np.ndarray:
         """Return alpha(c) per task."""
-        return torch.sigmoid(tuned.alpha_logit.detach()).numpy()
+        return mixture_alpha(tuned)
