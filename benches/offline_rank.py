@@ -105,6 +105,23 @@ def timed(cmd: list[str]) -> tuple[float, float, str]:
     return wall, children_cpu() - cpu, proc.stderr
 
 
+def phases_seconds(stderr: str) -> dict[str, float]:
+    """Return the phases ``rank --timings`` printed (its last stderr line), in seconds.
+
+    Parameters
+    ----------
+    stderr : str
+        The process's standard error.
+
+    Returns
+    -------
+    dict
+        The line's keys (``read_us``, ``compute_us``, ...), values divided by 1e6.
+    """
+    phases = json.loads(stderr.strip().splitlines()[-1])
+    return {k: v / 1e6 for k, v in phases.items()}
+
+
 def main() -> None:
     """Run the interleaved processes, print the table and write the JSON."""
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
@@ -139,8 +156,7 @@ def main() -> None:
         for _ in range(args.repeats):
             version_s.append(timed([str(args.binary), "--version"])[0])
             wall, cpu, err = timed(rank)
-            phases = json.loads(err.strip().splitlines()[-1])
-            run = {k: v / 1e6 for k, v in phases.items()}
+            run = phases_seconds(err)
             run["wall"] = wall
             run["cpu"] = cpu
             run["beyond_compute"] = wall - run["compute_us"]
@@ -157,9 +173,9 @@ def main() -> None:
                     "beyond_compute": b_wall - b_compute,
                 }
                 if base[-1] == "--timings":
-                    b_phases = json.loads(b_err.strip().splitlines()[-1])
+                    b_phases = phases_seconds(b_err)
                     for key in ("read_us", "validate_us", "write_us", "main_us"):
-                        b_run[key.removesuffix("_us")] = b_phases[key] / 1e6
+                        b_run[key.removesuffix("_us")] = b_phases[key]
                 baseline.append(b_run)
                 baseline_picks = answer["picks"]
             print(

@@ -520,10 +520,11 @@ pub fn rank_file_timed(
 /// A zeroed, page-aligned buffer of at least `len` bytes (a whole number of u64 words), its
 /// pages populated by the kernel when it is mapped.
 ///
-/// Reading a 22 MB request into fresh heap memory spent most of its time in page faults, one
-/// per 4 KiB page as the kernel copied into it (18 ms of 20 on a 2-vCPU VM; prefaulted, the
-/// copy itself takes 2.6 ms). `MAP_POPULATE` builds the same pages in one system call, about
-/// half the cost (measured in `benches/offline_rank.py`, see the README's offline table).
+/// Reading a 22 MB request into fresh heap memory spends most of its time in page faults, one
+/// per 4 KiB page as the kernel copies into it (on a 2-vCPU VM: 18 ms faulted in one by one,
+/// 10.5 ms with the pages populated up front, 2.6 ms into pages that already exist).
+/// `MAP_POPULATE` builds them in one system call: the read of `benches/offline_rank.py` went
+/// from 16.1 to 14.5 ms (the README's offline table).
 fn populated_buffer(len: usize) -> std::io::Result<memmap2::MmapMut> {
     memmap2::MmapOptions::new()
         .len(len.next_multiple_of(8).max(8))
