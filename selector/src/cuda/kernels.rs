@@ -144,6 +144,21 @@ impl BlockTable {
     }
 }
 
+/// Checks that the packed Gram buffer holds every block's m² entries. Not a matrix extent
+/// (`check_extent`): the kernels index it with the table's 64-bit offsets, so its length is not
+/// bound by the libraries' 32-bit sizes.
+fn check_gram_buffer(what: &'static str, len: usize, table: &BlockTable) -> Result<(), GpuError> {
+    let need = table.gram_len();
+    if need <= len {
+        Ok(())
+    } else {
+        Err(GpuError::Call {
+            call: what,
+            detail: format!("the blocks' Grams need {need} elements, the buffer has {len}"),
+        })
+    }
+}
+
 /// Tile edge of `block_grams` (`TILE` in the source).
 const GRAM_TILE: usize = 32;
 
@@ -296,7 +311,7 @@ impl Gpu {
         let rows = table.rows();
         check_extent("block_grams x", x.len(), 0, d, rows, d.max(1))?;
         check_extent("block_grams u", u.len(), 0, d, rows, d.max(1))?;
-        check_extent("block_grams grams", grams.len(), 0, table.gram_len(), 1, 1)?;
+        check_gram_buffer("block_grams grams", grams.len(), table)?;
         if table.n_tiles == 0 || d == 0 {
             return Ok(());
         }
@@ -344,14 +359,7 @@ impl Gpu {
             return Ok(());
         }
         let rows = table.rows();
-        check_extent(
-            "block_factor_solve grams",
-            grams.len(),
-            0,
-            table.gram_len(),
-            1,
-            1,
-        )?;
+        check_gram_buffer("block_factor_solve grams", grams.len(), table)?;
         check_extent("block_factor_solve u", u.len(), 0, d, rows, d.max(1))?;
         check_extent("block_factor_solve own", own.len(), 0, k, 1, k)?;
         check_extent("block_factor_solve fail", fail.len(), 0, k, 1, k)?;
