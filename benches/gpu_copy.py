@@ -63,6 +63,10 @@ class AlreadyPinned:
         """Nothing to register: no split points."""
         return ()
 
+    def splits(self, view: np.ndarray) -> tuple[int, ...]:
+        """No registered cells: a plain copy needs no cut."""
+        return ()
+
 
 def _median(fn: Callable[[], Any], repeats: int) -> tuple[float, list[float]]:
     fn()  # warm-up
@@ -123,6 +127,7 @@ def _torch_chunk_size(
         return src[a:b]
 
     res: dict[str, Any] = {"chunk_rows": rows, "chunk_mib": rows * d * 4 / MIB}
+    pinned_segments().release()  # plain: into pageable memory (the registered run re-registers)
     res["plain"] = _record("plain", nbytes, repeats, lambda: _loop(HostCopy(view), chunks, n, rows))
     view.fill(np.nan)
     probe = PinnedCopy(view)
@@ -273,6 +278,7 @@ def bench_e2e_torch(view: np.ndarray, chunk_rows: int, repeats: int) -> dict[str
     res: dict[str, Any] = {"rows": n, "dim": d, "chunk_rows": chunk_rows}
     res["compute"] = _record("compute only", nbytes, repeats, lambda: embedder(obs))
     want = embedder(obs).cpu().numpy()
+    pinned_segments().release()  # plain: into pageable memory
     res["plain"] = _record(
         "write plain", nbytes, repeats, lambda: embedder.write(obs, out=view, copy=HostCopy(view))
     )
@@ -321,6 +327,7 @@ def bench_e2e_jax(view: np.ndarray, chunk_rows: int, repeats: int) -> dict[str, 
         "compute only", nbytes, repeats, lambda: embedder(params, obs).block_until_ready()
     )
     want = np.asarray(embedder(params, obs))
+    pinned_segments().release()  # plain: into pageable memory
     res["plain"] = _record(
         "write plain", nbytes, repeats, lambda: embedder.write(params, obs, view, pinned=False)
     )

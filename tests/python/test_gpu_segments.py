@@ -235,3 +235,33 @@ def test_process_exit_unregisters_what_the_process_registry_registered(selector)
     registered = int(next(line for line in lines if line.startswith("registered")).split()[1])
     assert registered >= 1
     assert sum(line.startswith("unregister") for line in lines) == registered
+
+
+def test_a_partly_registered_segment_tells_a_plain_copy_where_to_split_and_registers_nothing(
+    selector,
+):
+    # CUDA refuses a copy that runs from a registered cell into unregistered memory (seen on an
+    # H200: "invalid argument"), so a plain copy into a partly registered loan must be cut.
+    registrar = CountingRegistrar()
+    segments = PinnedSegments()
+    try:
+        with amf_selector.Client(selector, max_request_bytes=64 << 20) as client:
+            with _loan(client, rows=20_000, dim=512) as req:  # three cells of 16 MiB
+                view = req.targets
+                assert segments.splits(view) == ()  # nothing registered: one copy is fine
+                segments.pin(view[:10], registrar)  # registers the first cell only
+                assert registrar.registers == 1
+                mapping = segments.mappings[0]
+                inner = sorted(
+                    p - view.ctypes.data
+                    for p in _cells_of(view, mapping, CELL_BYTES)
+                    if p > view.ctypes.data
+                )
+                assert len(inner) >= 2
+                assert list(segments.splits(view)) == inner
+                assert registrar.registers == 1  # splits() registered nothing
+                assert segments.splits(np.zeros((100, 512), np.float32)) == ()  # not a loan
+                segments.release()
+                assert segments.splits(view) == ()
+    finally:
+        segments.close()

@@ -15,9 +15,9 @@ import torch
 from gpu_fakes import SharedFile, small_loan
 
 import amf_selector
-from amf_selector.gpu import PinnedCopy, PinnedSegments, TorchBinding
+from amf_selector.gpu import PinnedCopy, PinnedSegments, TorchBinding, pinned_segments
 from amf_selector.gpu.bindings import TorchRegistrar
-from amf_selector.torch import Embedder
+from amf_selector.torch import Embedder, HostCopy
 from policies import Interrupting, gaussian_mlp
 
 pytestmark = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
@@ -99,6 +99,24 @@ def test_the_default_copy_of_a_cuda_embedder_is_the_registered_one(client):
         embedder.write(obs, out=req.targets)  # default_copy -> PinnedCopy
         np.testing.assert_array_equal(req.targets, want)
         assert torch.from_numpy(req.targets).is_pinned()
+
+
+def test_a_plain_copy_into_a_partly_registered_loan_is_cut_at_its_cells(selector):
+    # On an H200 one torch copy_ from the GPU into a loan whose segment was registered only in
+    # part failed with "invalid argument"; HostCopy (and PinnedCopy's plain fallback) now cut
+    # such a copy at the registered cells.
+    segments = pinned_segments()
+    src = torch.randn(20_000, 512, device="cuda")  # 41 MB: three cells of 16 MiB
+    want = src.cpu().numpy()
+    with amf_selector.Client(selector, max_request_bytes=64 << 20) as client:
+        with small_loan(client, 20_000, 512) as req:
+            view = req.targets
+            view.fill(POISON)
+            segments.pin(view[:10], TorchBinding().registrar)  # the first cell only
+            assert segments.splits(view)
+            HostCopy(view)(0, view.shape[0], src)
+            np.testing.assert_array_equal(view, want)
+    assert segments.pinned_bytes == 0  # the client's close unregistered the cell
 
 
 def test_a_plain_numpy_out_on_cuda_falls_back_with_the_same_bytes(caplog):

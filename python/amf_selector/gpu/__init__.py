@@ -18,7 +18,7 @@ See ``python/amf_selector/gpu/README.md``.
 
 from .bindings import Binding, CupyBinding, TorchBinding, binding_for, is_cuda_array
 from .maps import Mapping, find_mapping, read_maps, still_mapped
-from .pinned_copy import PinnedCopy
+from .pinned_copy import PinnedCopy, copy_plain
 from .segments import (
     CELL_BYTES,
     NotPinnable,
@@ -38,6 +38,7 @@ __all__ = [
     "PinnedSegments",
     "Registrar",
     "RegistrationRefused",
+    "copy_plain",
     "TorchBinding",
     "binding_for",
     "find_mapping",

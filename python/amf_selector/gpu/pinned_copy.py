@@ -35,7 +35,7 @@ import numpy as np
 from .bindings import Binding, binding_for, is_cuda_array, is_torch_tensor
 from .segments import NotPinnable, PinnedSegments, log_fallback, pinned_segments
 
-__all__ = ["PinnedCopy"]
+__all__ = ["PinnedCopy", "copy_plain"]
 
 _log = logging.getLogger("amf_selector.gpu")
 
@@ -108,7 +108,7 @@ class PinnedCopy:
         if self.mode is None:
             self._choose(rows)
         if self.mode == "plain":
-            _plain_copy(self.out[start:stop], rows, stop - start)
+            copy_plain(self.out[start:stop], rows, stop - start, self._segments)
         else:
             self._enqueue(start, stop, rows)
 
@@ -184,11 +184,41 @@ class PinnedCopy:
         return [(a, b) for a, b in zip(edges, edges[1:], strict=False) if b > a]
 
 
-def _plain_copy(dst: np.ndarray, rows: Any, n: int) -> None:
-    """Copy the first ``n`` rows into ``dst``, blocking (pageable for device rows)."""
-    if is_torch_tensor(rows):
-        import torch
+def copy_plain(dst: np.ndarray, rows: Any, n: int, segments: PinnedSegments | None = None) -> None:
+    """Copy the first ``n`` rows of ``rows`` into ``dst``, blocking (pageable for device rows).
 
-        torch.from_numpy(dst).copy_(rows[:n])
-    else:
+    A torch CUDA tensor is copied straight into ``dst``'s memory, cut at the registered cells of
+    its segment (:meth:`PinnedSegments.splits`): CUDA refuses a copy that runs from a registered
+    range into memory outside it, which a plain copy into a partly registered loan would do.
+    Other arrays go through host memory first (``numpy.asarray``), which needs no cut.
+
+    Parameters
+    ----------
+    dst : numpy.ndarray
+        C-contiguous destination of ``n`` rows.
+    rows : torch.Tensor or array
+        At least ``n`` rows of ``dst``'s width.
+    n : int
+        Rows to copy.
+    segments : PinnedSegments, optional
+        The registry whose cells to respect (default the process's).
+    """
+    if not is_torch_tensor(rows):
         np.copyto(dst, np.asarray(rows)[:n], casting="same_kind")
+        return
+    import torch
+
+    src = rows[:n]
+    if not src.is_cuda:
+        torch.from_numpy(dst).copy_(src)
+        return
+    registry = segments if segments is not None else pinned_segments()
+    cuts = [b // dst.itemsize for b in registry.splits(dst)]
+    if not cuts:
+        torch.from_numpy(dst).copy_(src)
+        return
+    flat_dst = torch.from_numpy(dst.reshape(-1))
+    flat_src = src.reshape(-1)
+    edges = [0, *cuts, flat_dst.numel()]
+    for a, b in zip(edges, edges[1:], strict=False):
+        flat_dst[a:b].copy_(flat_src[a:b])

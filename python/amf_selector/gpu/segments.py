@@ -228,8 +228,28 @@ class PinnedSegments:
                 )
             for k in missing:
                 self._register(mapping, k, registrar)
-            bounds = (mapping.start + k * self.cell_bytes for k in range(first + 1, last + 1))
-            return tuple(b - addr for b in bounds)
+            return self._inner_bounds(mapping, addr, nbytes)
+
+    def splits(self, view: np.ndarray) -> tuple[int, ...]:
+        """Where a plain copy into ``view`` must be split, without registering anything.
+
+        CUDA refuses a device-to-host copy whose destination runs from a registered range into
+        memory outside it ("invalid argument"), so once a segment has registered cells, every
+        copy into it, pinned or plain, must be cut at the cell boundaries. A view in a mapping
+        without registered cells needs no split.
+
+        Returns
+        -------
+        tuple of int
+            As for :meth:`pin`: the cell boundaries strictly inside the view, as byte offsets
+            from its start; empty if no cell of its mapping is registered.
+        """
+        addr, nbytes = int(view.ctypes.data), int(view.nbytes)
+        with self._lock:
+            for mapping in self._cells:
+                if nbytes and mapping.contains(addr, nbytes):
+                    return self._inner_bounds(mapping, addr, nbytes)
+        return ()
 
     def release(self) -> None:
         """Unregister every cell (failures are logged, never raised); later writes register again.
@@ -249,6 +269,12 @@ class PinnedSegments:
             self._hooked = False
 
     # ------------------------------------------------------------------------------------------
+
+    def _inner_bounds(self, mapping: Mapping, addr: int, nbytes: int) -> tuple[int, ...]:
+        """Cell boundaries strictly inside ``[addr, addr + nbytes)``, relative to ``addr``."""
+        first = (addr - mapping.start) // self.cell_bytes
+        last = (addr + nbytes - 1 - mapping.start) // self.cell_bytes
+        return tuple(mapping.start + k * self.cell_bytes - addr for k in range(first + 1, last + 1))
 
     def _cell_range(self, mapping: Mapping, k: int) -> tuple[int, int]:
         start = mapping.start + k * self.cell_bytes

@@ -23,7 +23,7 @@ from typing import Protocol
 import numpy as np
 import torch
 
-from ..gpu import PinnedCopy
+from ..gpu import PinnedCopy, copy_plain
 
 __all__ = ["ChunkCopy", "HostCopy", "TensorCopy", "check_out", "default_copy", "write_chunks"]
 
@@ -114,8 +114,15 @@ class HostCopy:
             )
 
     def __call__(self, start: int, stop: int, rows: torch.Tensor) -> None:
-        """Copy ``rows`` into ``out[start:stop]`` (blocking)."""
-        self._dest[start:stop].copy_(rows)
+        """Copy ``rows`` into ``out[start:stop]`` (blocking).
+
+        Device rows are cut at the registered cells of ``out``'s segment, if any
+        (:func:`amf_selector.gpu.copy_plain`): CUDA refuses one copy across a registration's end.
+        """
+        if rows.is_cuda:
+            copy_plain(self.out[start:stop], rows, stop - start)
+        else:
+            self._dest[start:stop].copy_(rows)
 
     def close(self) -> None:
         """Nothing is left in flight: each copy above is synchronous."""
