@@ -1274,8 +1274,12 @@ def main(argv: Sequence[str] | None = None) -> int:
             f"{c['accuracy_standardized']:.2f} standardised, chance {c['chance']:.2f}"
         )
     print()
+    found = sorted({r["seeds"] for r in runs})
+    seeds_text = f"{n_seeds} seeds"
+    if found != [n_seeds]:  # a partial --summarize: runs per (setting, strategy) differ
+        seeds_text = f"seeds finished per run group: {found} of {n_seeds}"
     print(
-        f"AUC = mean multi-task success over rounds 1..{config.rounds} ({n_seeds} seeds; "
+        f"AUC = mean multi-task success over rounds 1..{config.rounds} ({seeds_text}; "
         "differences paired by seed, 90% bootstrap CI)"
     )
     print(
