@@ -224,8 +224,9 @@ def plot_success(
             ax.set_xlabel("fine-tuning demonstrations")
     for j in range(n_panels, n_rows * n_cols):
         axes[j // n_cols][j % n_cols].set_visible(False)
-    n_seeds = max(r["seeds"] for r in runs)
-    fig.suptitle(f"{title}: success vs demonstrations (mean, 90% CI over {n_seeds} seeds)")
+    counts = sorted({r["seeds"] for r in runs})
+    seeds = f"{counts[0]} seeds" if len(counts) == 1 else f"{counts[0]}-{counts[-1]} seeds per line"
+    fig.suptitle(f"{title}: success vs demonstrations (mean, 90% CI over {seeds})")
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
