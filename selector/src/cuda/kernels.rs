@@ -117,38 +117,88 @@ impl CrossElem for f64 {
     }
 }
 
-/// The candidate blocks as the kernels see them: row starts (K + 1, device), Gram offsets
-/// (K + 1, device) and the Gram tile list, with their host copies for the checks.
-pub(crate) struct BlockTable {
-    pub starts_host: Vec<i32>,
-    pub starts: CudaSlice<i32>,
-    pub gram_offsets_host: Vec<i64>,
-    pub gram_offsets: CudaSlice<i64>,
-    pub tiles: CudaSlice<i32>,
-    pub n_tiles: usize,
+/// The host side of a block table: row starts (K + 1), Gram offsets (K + 1) and the Gram tile
+/// list (block, tile row, tile column), built from the blocks' row starts. The checks before
+/// each launch read it, so they can be tested without a GPU.
+pub(crate) struct BlockLayout {
+    pub starts: Vec<i32>,
+    pub gram_offsets: Vec<i64>,
+    pub tiles: Vec<i32>,
 }
 
-impl BlockTable {
+impl BlockLayout {
+    /// The layout of blocks with row starts `starts` (non-decreasing, K + 1 entries).
+    pub(crate) fn new(starts: &[usize]) -> Result<Self, GpuError> {
+        let too_big = || GpuError::call("block table", "more than 2^31 candidate rows");
+        let starts_i32: Vec<i32> = starts
+            .iter()
+            .map(|&s| i32::try_from(s).map_err(|_| too_big()))
+            .collect::<Result<_, _>>()?;
+        let mut gram_offsets = Vec::with_capacity(starts.len());
+        let mut tiles = Vec::new();
+        let mut offset = 0i64;
+        gram_offsets.push(0);
+        for (b, w) in starts.windows(2).enumerate() {
+            let m = w[1] - w[0];
+            offset += (m * m) as i64;
+            gram_offsets.push(offset);
+            let t = m.div_ceil(GRAM_TILE);
+            for ti in 0..t {
+                for tj in 0..=ti {
+                    tiles.extend([b as i32, ti as i32, tj as i32]);
+                }
+            }
+        }
+        Ok(Self {
+            starts: starts_i32,
+            gram_offsets,
+            tiles,
+        })
+    }
+
     pub(crate) fn n_blocks(&self) -> usize {
-        self.starts_host.len().saturating_sub(1)
+        self.starts.len().saturating_sub(1)
     }
 
     /// Elements of the packed Gram buffer.
     pub(crate) fn gram_len(&self) -> usize {
-        self.gram_offsets_host.last().map_or(0, |&x| x as usize)
+        self.gram_offsets.last().map_or(0, |&x| x as usize)
     }
 
     /// Candidate rows in all.
     pub(crate) fn rows(&self) -> usize {
-        self.starts_host.last().map_or(0, |&x| x as usize)
+        self.starts.last().map_or(0, |&x| x as usize)
+    }
+
+    pub(crate) fn n_tiles(&self) -> usize {
+        self.tiles.len() / 3
+    }
+}
+
+/// The candidate blocks as the kernels see them: the [`BlockLayout`] and its device copies.
+pub(crate) struct BlockTable {
+    pub host: BlockLayout,
+    pub starts: CudaSlice<i32>,
+    pub gram_offsets: CudaSlice<i64>,
+    pub tiles: CudaSlice<i32>,
+}
+
+impl BlockTable {
+    pub(crate) fn n_blocks(&self) -> usize {
+        self.host.n_blocks()
+    }
+
+    /// Elements of the packed Gram buffer.
+    pub(crate) fn gram_len(&self) -> usize {
+        self.host.gram_len()
     }
 }
 
 /// Checks that the packed Gram buffer holds every block's m² entries. Not a matrix extent
 /// (`check_extent`): the kernels index it with the table's 64-bit offsets, so its length is not
 /// bound by the libraries' 32-bit sizes.
-fn check_gram_buffer(what: &'static str, len: usize, table: &BlockTable) -> Result<(), GpuError> {
-    let need = table.gram_len();
+fn check_gram_buffer(what: &'static str, len: usize, layout: &BlockLayout) -> Result<(), GpuError> {
+    let need = layout.gram_len();
     if need <= len {
         Ok(())
     } else {
@@ -159,55 +209,63 @@ fn check_gram_buffer(what: &'static str, len: usize, table: &BlockTable) -> Resu
     }
 }
 
+/// The checks `block_grams` launches after: x and u hold d × rows, the Gram buffer every block's.
+fn check_block_grams(
+    layout: &BlockLayout,
+    (x_len, u_len, grams_len): (usize, usize, usize),
+    d: usize,
+) -> Result<(), GpuError> {
+    let rows = layout.rows();
+    check_extent("block_grams x", x_len, 0, d, rows, d.max(1))?;
+    check_extent("block_grams u", u_len, 0, d, rows, d.max(1))?;
+    check_gram_buffer("block_grams grams", grams_len, layout)
+}
+
+/// The checks `block_factor_solve` launches after (lengths of grams, u, own, fail and w).
+fn check_block_factor_solve(
+    layout: &BlockLayout,
+    (grams_len, u_len, own_len, fail_len): (usize, usize, usize, usize),
+    w_len: Option<usize>,
+    d: usize,
+) -> Result<(), GpuError> {
+    let (rows, k) = (layout.rows(), layout.n_blocks());
+    check_gram_buffer("block_factor_solve grams", grams_len, layout)?;
+    check_extent("block_factor_solve u", u_len, 0, d, rows, d.max(1))?;
+    check_extent("block_factor_solve own", own_len, 0, k, 1, k)?;
+    check_extent("block_factor_solve fail", fail_len, 0, k, 1, k)?;
+    if let Some(w_len) = w_len {
+        check_extent("block_factor_solve w", w_len, 0, d, rows, d.max(1))?;
+    }
+    Ok(())
+}
+
 /// Tile edge of `block_grams` (`TILE` in the source).
 const GRAM_TILE: usize = 32;
 
 impl Gpu {
     /// Uploads the block layout: `starts` (non-decreasing row starts, K + 1 entries).
     pub(crate) fn block_table(&self, starts: &[usize]) -> Result<BlockTable, GpuError> {
-        let too_big = || GpuError::call("block table", "more than 2^31 candidate rows");
-        let starts_host: Vec<i32> = starts
-            .iter()
-            .map(|&s| i32::try_from(s).map_err(|_| too_big()))
-            .collect::<Result<_, _>>()?;
-        let mut gram_offsets_host = Vec::with_capacity(starts.len());
-        let mut tiles_host = Vec::new();
-        let mut offset = 0i64;
-        gram_offsets_host.push(0);
-        for (b, w) in starts.windows(2).enumerate() {
-            let m = w[1] - w[0];
-            offset += (m * m) as i64;
-            gram_offsets_host.push(offset);
-            let t = m.div_ceil(GRAM_TILE);
-            for ti in 0..t {
-                for tj in 0..=ti {
-                    tiles_host.extend([b as i32, ti as i32, tj as i32]);
-                }
-            }
-        }
-        let n_tiles = tiles_host.len() / 3;
+        let host = BlockLayout::new(starts)?;
         let upload = |s: &[i32]| {
             self.compute
                 .clone_htod(s)
                 .map_err(|e| GpuError::call("cuMemcpyHtoD", e))
         };
-        let starts = upload(&starts_host)?;
-        let tiles = upload(if tiles_host.is_empty() {
+        let starts = upload(&host.starts)?;
+        let tiles = upload(if host.tiles.is_empty() {
             &[0]
         } else {
-            &tiles_host
+            &host.tiles
         })?;
         let gram_offsets = self
             .compute
-            .clone_htod(&gram_offsets_host)
+            .clone_htod(&host.gram_offsets)
             .map_err(|e| GpuError::call("cuMemcpyHtoD", e))?;
         Ok(BlockTable {
-            starts_host,
+            host,
             starts,
-            gram_offsets_host,
             gram_offsets,
             tiles,
-            n_tiles,
         })
     }
 
@@ -308,16 +366,14 @@ impl Gpu {
         noise: f64,
         grams: &mut CudaSlice<f64>,
     ) -> Result<(), GpuError> {
-        let rows = table.rows();
-        check_extent("block_grams x", x.len(), 0, d, rows, d.max(1))?;
-        check_extent("block_grams u", u.len(), 0, d, rows, d.max(1))?;
-        check_gram_buffer("block_grams grams", grams.len(), table)?;
-        if table.n_tiles == 0 || d == 0 {
+        check_block_grams(&table.host, (x.len(), u.len(), grams.len()), d)?;
+        let n_tiles = table.host.n_tiles();
+        if n_tiles == 0 || d == 0 {
             return Ok(());
         }
         let d32 = d as i32;
         let cfg = LaunchConfig {
-            grid_dim: (table.n_tiles as u32, 1, 1),
+            grid_dim: (n_tiles as u32, 1, 1),
             block_dim: (32, 8, 1),
             shared_mem_bytes: 0,
         };
@@ -358,14 +414,12 @@ impl Gpu {
         if blocks.start >= blocks.end || blocks.end > k {
             return Ok(());
         }
-        let rows = table.rows();
-        check_gram_buffer("block_factor_solve grams", grams.len(), table)?;
-        check_extent("block_factor_solve u", u.len(), 0, d, rows, d.max(1))?;
-        check_extent("block_factor_solve own", own.len(), 0, k, 1, k)?;
-        check_extent("block_factor_solve fail", fail.len(), 0, k, 1, k)?;
-        if let Some(w) = &w {
-            check_extent("block_factor_solve w", w.len(), 0, d, rows, d.max(1))?;
-        }
+        check_block_factor_solve(
+            &table.host,
+            (grams.len(), u.len(), own.len(), fail.len()),
+            w.as_ref().map(|w| w.len()),
+            d,
+        )?;
         // The kernel indexes blocks by blockIdx.x: shift the tables to the range's first.
         let first = blocks.start;
         let starts = table.starts.slice(first..);
@@ -424,8 +478,8 @@ impl Gpu {
         if rows == 0 || n_blocks == 0 {
             return Ok(());
         }
-        let col0 = table.starts_host[blocks.start] as usize;
-        let cols = table.starts_host[blocks.end] as usize - col0;
+        let col0 = table.host.starts[blocks.start] as usize;
+        let cols = table.host.starts[blocks.end] as usize - col0;
         let tiles = rows.div_ceil(THREADS as usize);
         check_extent("panel_gains e", e.len(), 0, rows, cols, rows)?;
         check_extent("panel_gains v", v.len(), 0, rows, 1, rows)?;
@@ -505,6 +559,44 @@ impl Gpu {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The checks before the Gram kernels accept the buffers the backend allocates for them
+    /// (`GpuSteps::new`: x and u d × R, the Gram buffer `gram_len`, own and fail K, w d × R),
+    /// for blocks of one row, of mixed sizes and one large block. Until 2026-12-24 the Gram
+    /// buffer was checked as a matrix of leading dimension 1, which refused every request with
+    /// two or more blocks on a GPU (found on an H200); this runs without one.
+    #[test]
+    fn the_gram_kernels_checks_accept_the_buffers_the_backend_allocates() {
+        let layouts: [Vec<usize>; 4] = [
+            (0..=20).collect(),        // 20 one-row blocks (activeft's shape)
+            vec![0, 3, 3, 10, 45, 46], // mixed, one empty
+            vec![0, 70],               // one block over several 32-row tiles
+            vec![0],                   // no block
+        ];
+        for starts in &layouts {
+            let layout = BlockLayout::new(starts).expect("layout");
+            let (r, k) = (layout.rows(), layout.n_blocks());
+            let want: usize = starts.windows(2).map(|w| (w[1] - w[0]).pow(2)).sum();
+            assert_eq!(layout.gram_len(), want, "{starts:?}");
+            for d in [1, 16] {
+                let (xu, grams) = ((r * d).max(1), layout.gram_len().max(1));
+                check_block_grams(&layout, (xu, xu, grams), d)
+                    .unwrap_or_else(|e| panic!("{starts:?} d={d}: {e}"));
+                for w in [None, Some(xu)] {
+                    check_block_factor_solve(&layout, (grams, xu, k.max(1), k.max(1)), w, d)
+                        .unwrap_or_else(|e| panic!("{starts:?} d={d}: {e}"));
+                }
+                if layout.gram_len() > 1 {
+                    let short = layout.gram_len() - 1;
+                    assert!(check_block_grams(&layout, (xu, xu, short), d).is_err());
+                    assert!(check_block_factor_solve(&layout, (short, xu, k, k), None, d).is_err());
+                }
+                if r > 0 {
+                    assert!(check_block_grams(&layout, (xu - 1, xu, grams), d).is_err());
+                }
+            }
+        }
+    }
 
     /// The kernel source compiles for Hopper with NVRTC (no GPU needed). Runs where libnvrtc
     /// is on the library path: scripts/setup.sh installs it into .venv and scripts/test.sh

@@ -721,7 +721,7 @@ impl<'g, 'p, 'a> GpuSteps<'g, 'p, 'a> {
         let widest = panels
             .iter()
             .map(|pn| {
-                self.table.starts_host[pn.end] as usize - self.table.starts_host[pn.start] as usize
+                self.table.host.starts[pn.end] as usize - self.table.host.starts[pn.start] as usize
             })
             .max()
             .unwrap_or(0)
@@ -945,8 +945,8 @@ impl<'g, 'p, 'a> GpuSteps<'g, 'p, 'a> {
         };
         let mut gains = vec![0.0; self.p.blocks.len()];
         for panel in panels {
-            let col0 = self.table.starts_host[panel.start] as usize;
-            let col1 = self.table.starts_host[panel.end] as usize;
+            let col0 = self.table.host.starts[panel.start] as usize;
+            let col1 = self.table.host.starts[panel.end] as usize;
             let nb = panel.len();
             let mut tile = 0;
             for start in (0..n).step_by(rows_per_chunk) {
