@@ -178,10 +178,15 @@ class PinnedCopy:
 
     def _pieces(self, lo: int, hi: int) -> list[tuple[int, int]]:
         """Split ``[lo, hi)`` (elements of the flat out) at registration boundaries."""
-        first = bisect.bisect_right(self._splits, lo)
-        last = bisect.bisect_left(self._splits, hi)
-        edges = [lo, *self._splits[first:last], hi]
-        return [(a, b) for a, b in zip(edges, edges[1:], strict=False) if b > a]
+        return _pieces(self._splits, lo, hi)
+
+
+def _pieces(splits: list[int], lo: int, hi: int) -> list[tuple[int, int]]:
+    """Cut ``[lo, hi)`` at the sorted ``splits`` that fall strictly inside it."""
+    first = bisect.bisect_right(splits, lo)
+    last = bisect.bisect_left(splits, hi)
+    edges = [lo, *splits[first:last], hi]
+    return [(a, b) for a, b in zip(edges, edges[1:], strict=False) if b > a]
 
 
 def copy_plain(dst: np.ndarray, rows: Any, n: int, segments: PinnedSegments | None = None) -> None:
@@ -214,11 +219,6 @@ def copy_plain(dst: np.ndarray, rows: Any, n: int, segments: PinnedSegments | No
         return
     registry = segments if segments is not None else pinned_segments()
     cuts = [b // dst.itemsize for b in registry.splits(dst)]
-    if not cuts:
-        torch.from_numpy(dst).copy_(src)
-        return
-    flat_dst = torch.from_numpy(dst.reshape(-1))
-    flat_src = src.reshape(-1)
-    edges = [0, *cuts, flat_dst.numel()]
-    for a, b in zip(edges, edges[1:], strict=False):
+    flat_dst, flat_src = torch.from_numpy(dst.reshape(-1)), src.reshape(-1)
+    for a, b in _pieces(cuts, 0, flat_dst.numel()):  # one piece when nothing is registered
         flat_dst[a:b].copy_(flat_src[a:b])

@@ -103,7 +103,6 @@ class HostCopy:
 
     def __init__(self, out: np.ndarray) -> None:
         self.out = out
-        self._dest = torch.from_numpy(out)  # shares out's memory
 
     def prepare(self, dim: int) -> None:
         """Check the destination's width."""
@@ -119,10 +118,7 @@ class HostCopy:
         Device rows are cut at the registered cells of ``out``'s segment, if any
         (:func:`amf_selector.gpu.copy_plain`): CUDA refuses one copy across a registration's end.
         """
-        if rows.is_cuda:
-            copy_plain(self.out[start:stop], rows, stop - start)
-        else:
-            self._dest[start:stop].copy_(rows)
+        copy_plain(self.out[start:stop], rows, stop - start)
 
     def close(self) -> None:
         """Nothing is left in flight: each copy above is synchronous."""
