@@ -450,7 +450,8 @@ fn print_workload(v: &Value) {
 }
 
 /// activeft's problem (benches/activeft_comparison.py): `vtl`, 10 of 10,000 one-row blocks,
-/// d = 512, 1,000 targets, kernel xᵀx', noise 0.01; prints the engine's profile.
+/// d = 512, 1,000 targets, kernel xᵀx', noise 0.01; prints the engine's profile with the
+/// selector's choice of precision for the forms and with f64 forms, alternated.
 fn aft_profile() {
     let (r, n, d) = (10_000, 1_000, 512);
     let mut rng = SplitMix(7);
@@ -477,16 +478,23 @@ fn aft_profile() {
         block_weight: None,
         task_counts: None,
     };
-    for _ in 0..3 {
-        let started = Instant::now();
-        let (out, profile) =
-            rank_profiled(&view, &EngineOptions::default(), &Tuning::default()).expect("rank");
-        println!(
-            "{:.4} s picks {:?}\n{}",
-            started.elapsed().as_secs_f64(),
-            out.picks,
-            serde_json::to_string(&profile).unwrap()
-        );
+    // The selector's choice (f32 forms for this size) alternated with f64 forms, side by side.
+    let f64_forms = Tuning {
+        precision: Some(Precision::F64),
+        ..Tuning::default()
+    };
+    for round in 0..3 {
+        for (label, tuning) in [("auto", Tuning::default()), ("f64", f64_forms)] {
+            let started = Instant::now();
+            let (out, profile) =
+                rank_profiled(&view, &EngineOptions::default(), &tuning).expect("rank");
+            println!(
+                "round {round} {label}: {:.4} s picks {:?}\n{}",
+                started.elapsed().as_secs_f64(),
+                out.picks,
+                serde_json::to_string(&profile).unwrap()
+            );
+        }
     }
 }
 

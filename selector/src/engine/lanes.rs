@@ -92,6 +92,34 @@ pub(crate) fn sum_squares(a: &[f64]) -> f64 {
 }
 
 #[inline(always)]
+fn dot_f32_kernel<const FMA: bool>(a: &[f32], b: &[f32]) -> f64 {
+    let n = a.len().min(b.len());
+    let mut acc = [0.0f64; 8];
+    let (a8, a_tail) = a[..n].split_at(n / 8 * 8);
+    let (b8, b_tail) = b[..n].split_at(n / 8 * 8);
+    for (x, y) in a8.chunks_exact(8).zip(b8.chunks_exact(8)) {
+        for l in 0..8 {
+            acc[l] = madd::<FMA>(f64::from(x[l]), f64::from(y[l]), acc[l]);
+        }
+    }
+    let mut tail = 0.0;
+    for (x, y) in a_tail.iter().zip(b_tail) {
+        tail = madd::<FMA>(f64::from(*x), f64::from(*y), tail);
+    }
+    fold(acc) + tail
+}
+
+/// Σ a_i b_i of two f32 vectors, each product and the sum in f64 (the conversions are exact).
+pub(crate) fn dot_f32(a: &[f32], b: &[f32]) -> f64 {
+    dispatch!(dot_f32_kernel(a, b))
+}
+
+/// Σ a_i² of an f32 vector, in f64.
+pub(crate) fn sum_squares_f32(a: &[f32]) -> f64 {
+    dot_f32(a, a)
+}
+
+#[inline(always)]
 fn dots2_kernel<const FMA: bool>(row: &[f32], u: &[f64], t: &[f64]) -> (f64, f64) {
     let n = row.len().min(u.len()).min(t.len());
     let (row, u, t) = (&row[..n], &u[..n], &t[..n]);
@@ -243,6 +271,9 @@ mod tests {
             assert!(close(dot(&u, &t), want), "n={n}");
             let want: f64 = u.iter().map(|a| a * a).sum();
             assert!(close(sum_squares(&u), want), "n={n}");
+            let want: f64 = row.iter().map(|&x| f64::from(x) * f64::from(x)).sum();
+            assert!(close(sum_squares_f32(&row), want), "n={n}");
+            assert!(close(dot_f32_kernel::<false>(&row, &row), want), "n={n}");
             let mut out = vec![0.0; n];
             scale_into(&row, 0.5, &mut out);
             assert!(out.iter().zip(&row).all(|(o, &x)| *o == 0.5 * f64::from(x)));

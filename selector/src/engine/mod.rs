@@ -66,6 +66,7 @@ mod dense;
 mod diagnostics;
 mod elem;
 mod error;
+mod forms;
 mod gains;
 mod greedy;
 mod kernel;

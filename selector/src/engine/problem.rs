@@ -170,8 +170,13 @@ impl<'a> Problem<'a> {
             target_variances: per_target || req.target_tasks.is_some(),
         };
         let space = tuning.space.unwrap_or_else(|| plan::choose_space(&sizes));
+        // The products whose precision the plan chooses: the cross products, or on the
+        // one-row `vtl` path (`single.rs`) the candidates' quadratic forms with the moment.
+        let one_row_vtl = vtl_moment && !blocks.is_empty() && blocks.iter().all(|b| b.len() == 1);
         let cross_flops = if per_target {
             steps as f64 * 2.0 * n * r * d
+        } else if one_row_vtl {
+            r * d * d
         } else {
             0.0
         };

@@ -15,29 +15,35 @@
 //! candidate rows, both products of a row together in AVX2 registers ([`super::lanes`]),
 //! split over the cores by row chunks (activeft's problem: 20 MB per step, from the L3 cache). P⁻¹x is the conditioned
 //! posterior's solve minus the picks' rank-one terms Σ_i g_i (g_iᵀx)/σ_i. The first step is the
-//! full transform (f64), as in [`super::gains`]. Exact: the same quantities as the general path,
-//! in a different order of operations.
+//! full transform (f64), as in [`super::gains`]; its quadratic forms, R·d² flops and most of the
+//! work, run in the request's product precision (f32 from 2 GFLOP up, as the cross products).
+//!
+//! In f32 each q_b carries a bound E_b on its error ([`super::forms`]); the rank-one updates
+//! are f64, so E_b stays an absolute bound while q_b may shrink. Before each pick the step
+//! checks, on the task scores and their bounds (the same weighted means), that no other task
+//! can beat the best; where one might, the forms of those tasks' blocks are recomputed in f64
+//! from the current posterior (u_b = P⁻¹ψ_b, q_b = u_bᵀGu_b, E_b = 0) and the pick is taken
+//! from them. So the picks are the f64 path's (up to f64 round-off) while the first step's
+//! product runs at the f32 rate; the first step's ranking scores are within E_b (≤ 1e-4
+//! relative in the reference tests; the observed error on activeft's problem ≤ 1e-6).
 
 use std::ops::Range;
 use std::time::Instant;
 
-use faer::linalg::matmul::matmul;
-use faer::linalg::matmul::triangular::{self, BlockStructure};
-use faer::{Accum, Par};
-
+use amf_bridge::outcome::RankedTask;
 use amf_bridge::view::Objective;
 
-use super::cpu;
 use super::dense::ColMat;
 use super::error::EngineError;
+use super::forms::{Forms32, Moment};
 use super::gains;
 use super::greedy::Selection;
 use super::kernel;
 use super::lanes;
 use super::moment;
 use super::parallel;
-use super::plan;
-use super::posterior::{cholesky_lower, Posterior};
+use super::plan::{self, Precision};
+use super::posterior::Posterior;
 use super::problem::Problem;
 use super::profile::{self, Profile};
 use super::scores;
@@ -51,117 +57,6 @@ pub(crate) fn applies(p: &Problem<'_>, objective: Objective) -> bool {
         && p.vtl_moment
         && !p.blocks.is_empty()
         && p.blocks.iter().all(|b| b.len() == 1)
-}
-
-/// The target second moment G, as its Cholesky factor L_G when G is positive definite (the
-/// quadratic forms xᵀGx = ‖L_Gᵀx‖² then cost half a product), else G itself.
-enum Moment {
-    Factor(ColMat),
-    Full(ColMat),
-}
-
-impl Moment {
-    fn new(mut g: ColMat) -> Self {
-        let full = g.clone();
-        match cholesky_lower(g.as_mut(), Par::Seq) {
-            Ok(()) => Moment::Factor(g),
-            Err(_) => Moment::Full(full),
-        }
-    }
-
-    fn bytes(&self) -> usize {
-        match self {
-            Moment::Factor(m) | Moment::Full(m) => m.bytes(),
-        }
-    }
-
-    /// Flops of the quadratic forms of `cols` columns.
-    fn form_flops(&self, d: usize, cols: usize) -> f64 {
-        let full = 2.0 * (cols * d * d) as f64;
-        match self {
-            Moment::Factor(_) => full / 2.0,
-            Moment::Full(_) => full,
-        }
-    }
-
-    /// x_jᵀ G x_j of the first `len` columns of `x`; `work` (same shape) is clobbered.
-    fn quadratic_forms(&self, x: &ColMat, work: &mut ColMat, len: usize) -> Vec<f64> {
-        let xs = x.first_cols(len);
-        match self {
-            Moment::Factor(l) => triangular::matmul(
-                work.first_cols_mut(len),
-                BlockStructure::Rectangular,
-                Accum::Replace,
-                l.as_ref().transpose(),
-                BlockStructure::TriangularUpper,
-                xs,
-                BlockStructure::Rectangular,
-                1.0,
-                Par::Seq,
-            ),
-            Moment::Full(g) => matmul(
-                work.first_cols_mut(len),
-                Accum::Replace,
-                g.as_ref(),
-                xs,
-                1.0,
-                Par::Seq,
-            ),
-        }
-        cpu::clear_upper_state();
-        (0..len)
-            .map(|j| match self {
-                // ‖L_Gᵀx‖² or xᵀ(Gx).
-                Moment::Factor(_) => lanes::sum_squares(work.col(j)),
-                Moment::Full(_) => lanes::dot(x.col(j), work.col(j)),
-            })
-            .collect()
-    }
-
-    /// G u (a d × 1 column).
-    fn apply(&self, u: &ColMat) -> ColMat {
-        let d = u.nrows();
-        let mut h = ColMat::zeros(d, 1);
-        match self {
-            Moment::Factor(l) => {
-                let mut y = ColMat::zeros(d, 1);
-                triangular::matmul(
-                    y.as_mut(),
-                    BlockStructure::Rectangular,
-                    Accum::Replace,
-                    l.as_ref().transpose(),
-                    BlockStructure::TriangularUpper,
-                    u.as_ref(),
-                    BlockStructure::Rectangular,
-                    1.0,
-                    Par::Seq,
-                );
-                triangular::matmul(
-                    h.as_mut(),
-                    BlockStructure::Rectangular,
-                    Accum::Replace,
-                    l.as_ref(),
-                    BlockStructure::TriangularLower,
-                    y.as_ref(),
-                    BlockStructure::Rectangular,
-                    1.0,
-                    Par::Seq,
-                );
-            }
-            Moment::Full(g) => {
-                matmul(
-                    h.as_mut(),
-                    Accum::Replace,
-                    g.as_ref(),
-                    u.as_ref(),
-                    1.0,
-                    Par::Seq,
-                );
-            }
-        }
-        cpu::clear_upper_state();
-        h
-    }
 }
 
 /// The picks so far as rank-one corrections of the conditioned posterior's P⁻¹.
@@ -186,22 +81,42 @@ impl Picks {
     }
 }
 
-/// c_b (posterior variances) and q_b = u_bᵀ G u_b of every candidate row at `post`, a panel of
-/// `transform_columns` rows per job; also the core-seconds of solves and of G products.
+/// The first step's c_b (posterior variances), q_b = u_bᵀ G u_b and the bounds E_b of the q_b
+/// (0 in f64) of every candidate row, with the core-seconds of solves and of G products.
+struct FirstPass {
+    c: Vec<f64>,
+    q: Vec<f64>,
+    bound: Vec<f64>,
+    solve_s: f64,
+    gemm_s: f64,
+}
+
+/// [`FirstPass`] at `post`, a panel of `transform_columns` rows per job; with `g32` the forms
+/// run in f32 (a form whose f32 numbers overflowed is computed in f64).
 fn initial_pass(
     p: &Problem<'_>,
     post: &Posterior,
     g: &Moment,
+    g32: Option<&Forms32>,
     workers: usize,
-) -> Result<(Vec<f64>, Vec<f64>, f64, f64), EngineError> {
+) -> Result<FirstPass, EngineError> {
     let (r, d) = (p.req.candidates.rows, p.dim);
     let cols = p.tuning.transform_columns.clamp(1, r.max(1));
+    // Staging per worker: x (f64), and G·x in f64, or x and G·x in f32 (and one f64 column).
+    let (cols64, cols32) = if g32.is_some() { (1, cols) } else { (cols, 0) };
     let parts = parallel::map_chunks(
         r,
         cols,
         workers,
-        || (ColMat::zeros(d, cols), ColMat::zeros(d, cols)),
-        |(x, gx), rows: Range<usize>| {
+        || {
+            (
+                ColMat::zeros(d, cols),
+                ColMat::zeros(d, cols64),
+                ColMat::<f32>::zeros(d, cols32),
+                ColMat::<f32>::zeros(d, cols32),
+            )
+        },
+        |(x, gx, x32, gx32), rows: Range<usize>| {
             let len = rows.len();
             let started = Instant::now();
             kernel::load_columns(p.req.candidates, rows, p.scale, x);
@@ -218,24 +133,109 @@ fn initial_pass(
                     .collect()
             };
             let mid = Instant::now();
-            let q = g.quadratic_forms(x, gx, len);
+            let (q, bound) = match g32 {
+                None => (g.quadratic_forms(x, gx, len), vec![0.0; len]),
+                Some(g32) => g32
+                    .quadratic_forms(x, x32, gx32, len)
+                    .into_iter()
+                    .enumerate()
+                    .map(|(j, f)| {
+                        if f.bound.is_finite() {
+                            (f.q, f.bound)
+                        } else {
+                            (form64(g, x.col(j), gx), 0.0)
+                        }
+                    })
+                    .unzip(),
+            };
             (
-                c,
-                q,
+                (c, q, bound),
                 (mid - started).as_secs_f64(),
                 mid.elapsed().as_secs_f64(),
             )
         },
     )?;
-    let (mut c, mut q) = (Vec::with_capacity(r), Vec::with_capacity(r));
-    let (mut solve_s, mut gemm_s) = (0.0, 0.0);
-    for (pc, pq, a, b) in parts {
-        c.extend(pc);
-        q.extend(pq);
-        solve_s += a;
-        gemm_s += b;
+    let mut first = FirstPass {
+        c: Vec::with_capacity(r),
+        q: Vec::with_capacity(r),
+        bound: Vec::with_capacity(r),
+        solve_s: 0.0,
+        gemm_s: 0.0,
+    };
+    for ((c, q, bound), a, b) in parts {
+        first.c.extend(c);
+        first.q.extend(q);
+        first.bound.extend(bound);
+        first.solve_s += a;
+        first.gemm_s += b;
     }
-    Ok((c, q, solve_s, gemm_s))
+    Ok(first)
+}
+
+/// uᵀGu of one f64 vector; `work` (at least one column) is clobbered.
+fn form64(g: &Moment, u: &[f64], work: &mut ColMat) -> f64 {
+    let mut x = ColMat::zeros(u.len(), 1);
+    x.col_mut(0).copy_from_slice(u);
+    g.quadratic_forms(&x, work, 1)[0]
+}
+
+/// Makes the step's pick the one the exact forms would give (module documentation): with
+/// the task scores and the same weighted means of the blocks' gain bounds s²·E_b/(c_b + ρ²),
+/// every task whose upper bound reaches the best task's lower bound has its blocks' forms
+/// recomputed in f64 at the current posterior (E_b = 0). One round suffices: a task left out
+/// is below the best's lower bound, which its exact score is not. Returns the task scores
+/// (of the settled gains) and how many forms it recomputed.
+#[allow(clippy::too_many_arguments)]
+fn settle(
+    p: &Problem<'_>,
+    post: &Posterior,
+    picks: &Picks,
+    g: &Moment,
+    c: &[f64],
+    q: &mut [f64],
+    bound: &mut [f64],
+    gains: &mut [f64],
+) -> Result<(Vec<RankedTask>, usize), EngineError> {
+    let s2 = p.scale * p.scale;
+    let gain_bounds: Vec<f64> = p
+        .blocks
+        .iter()
+        .map(|b| s2 * bound[b.start] / (c[b.start].max(0.0) + p.noise))
+        .collect();
+    let scores = scores::task_scores(p, gains);
+    let errors = scores::task_scores(p, &gain_bounds);
+    let Some(best) = scores::best(&scores) else {
+        return Ok((scores, 0));
+    };
+    let at = scores.iter().position(|t| t.task == best).unwrap_or(0);
+    let floor = scores[at].score - errors[at].score;
+    let contenders: Vec<u32> = scores
+        .iter()
+        .zip(&errors)
+        .filter(|(t, e)| t.task != best && t.score + e.score >= floor)
+        .map(|(t, _)| t.task)
+        .collect();
+    if contenders.is_empty() {
+        return Ok((scores, 0));
+    }
+    let d = p.dim;
+    let (mut u, mut work) = (ColMat::zeros(d, 1), ColMat::zeros(d, 1));
+    let mut recomputed = 0;
+    for task in contenders.into_iter().chain([best]) {
+        for &b in &p.task_blocks[task as usize] {
+            let j = p.blocks[b].start;
+            if bound[j] == 0.0 {
+                continue;
+            }
+            kernel::load_columns(p.req.candidates, j..j + 1, p.scale, &mut u);
+            picks.solve(post, &mut u);
+            q[j] = g.quadratic_forms(&u, &mut work, 1)[0];
+            bound[j] = 0.0;
+            recomputed += 1;
+        }
+    }
+    gains.copy_from_slice(&block_gains(p, c, q)?);
+    Ok((scores::task_scores(p, gains), recomputed))
 }
 
 /// Block gains s²·q_b/(c_b + ρ²) (each block is one row).
@@ -275,6 +275,7 @@ pub(crate) fn greedy(
     }
     let started = Instant::now();
     let g = Moment::new(moment::target_moment(p));
+    let g32 = (p.precision == Precision::F32).then(|| Forms32::new(&g));
     let n = p.targets.rows as f64;
     let factor = (d * d * d) as f64 / 3.0;
     profile::add(
@@ -289,7 +290,13 @@ pub(crate) fn greedy(
         plan::transform_flops(post.space(), post.observed(), d, (0..r).map(|_| 1), false);
     let products = g.form_flops(d, r);
     let workers = parallel::workers_for(transform + products, p.threads);
-    let (mut c, mut q, solve_s, gemm_s) = initial_pass(p, &post, &g, workers)?;
+    let FirstPass {
+        mut c,
+        mut q,
+        mut bound,
+        solve_s,
+        gemm_s,
+    } = initial_pass(p, &post, &g, g32.as_ref(), workers)?;
     let wall = started.elapsed().as_secs_f64();
     let share = if solve_s + gemm_s > 0.0 {
         solve_s / (solve_s + gemm_s)
@@ -303,13 +310,30 @@ pub(crate) fn greedy(
     profile.panels = r.div_ceil(p.tuning.transform_columns.max(1));
     profile.workers = profile.workers.max(workers);
     let staging = workers * 2 * d * p.tuning.transform_columns.min(r) * 8;
-    profile.held(post.bytes() + g.bytes() + staging + 2 * r * 8);
+    let g32_bytes = g32.as_ref().map_or(0, Forms32::bytes);
+    profile.held(post.bytes() + g.bytes() + g32_bytes + staging + 3 * r * 8);
 
     let mut picks = Picks { terms: Vec::new() };
     let mut gains = block_gains(p, &c, &q)?;
     for step in 0..batch.max(1) {
         profile.steps += 1;
-        let task_scores = scores::task_scores(p, &gains);
+        let task_scores = if g32.is_some() {
+            let started = Instant::now();
+            let (task_scores, f64_forms) =
+                settle(p, &post, &picks, &g, &c, &mut q, &mut bound, &mut gains)?;
+            if f64_forms > 0 {
+                let flops = f64_forms as f64 * g.form_flops(d, 1);
+                profile::add(&mut profile.phases.posterior_update, started, flops);
+                tracing::debug!(
+                    step,
+                    f64_forms,
+                    "forms recomputed in f64 to settle the pick"
+                );
+            }
+            task_scores
+        } else {
+            scores::task_scores(p, &gains)
+        };
         let Some(pick) = scores::best(&task_scores) else {
             break;
         };
@@ -455,5 +479,87 @@ mod tests {
             }
             assert_eq!(a.target_variances, b.target_variances);
         }
+    }
+
+    /// Settling (`settle`): f32 forms anywhere within their bounds, here moved so that the
+    /// point values rank the tasks wrongly (the best task's forms halved, every other task's
+    /// doubled, each by its bound), still give the f64 pick, from the contenders' forms
+    /// recomputed in f64; bounds that separate the tasks recompute nothing.
+    #[test]
+    fn settling_gives_the_f64_pick_from_forms_anywhere_within_their_bounds() {
+        let (d, n, r) = (6, 40, 12);
+        let targets = random(n * d, 11);
+        let cands = random(r * d, 12);
+        let cb: Vec<u32> = (0..r as u32).collect();
+        let bt: Vec<u32> = (0..r as u32).map(|b| b % 4).collect();
+        let req = RankRequestView {
+            params: RankParams {
+                objective: Objective::Vtl,
+                n_tasks: 4,
+                batch_size: 3,
+                noise_var: 0.05,
+                ..RankParams::default()
+            },
+            conditioning: MatrixView::new(&[], 0, d).unwrap(),
+            targets: MatrixView::new(&targets, n, d).unwrap(),
+            target_weights: None,
+            target_tasks: None,
+            candidates: MatrixView::new(&cands, r, d).unwrap(),
+            candidate_block: &cb,
+            block_task: &bt,
+            block_weight: None,
+            task_counts: None,
+        };
+        let p = Problem::new(&req, &EngineOptions::default(), &Tuning::default()).unwrap();
+        let post = Posterior::prior(p.space, d, p.noise);
+        let g = Moment::new(moment::target_moment(&p));
+        let exact = initial_pass(&p, &post, &g, None, 1).unwrap();
+        let best = scores::best(&scores::task_scores(
+            &p,
+            &block_gains(&p, &exact.c, &exact.q).unwrap(),
+        ));
+        let picks = Picks { terms: Vec::new() };
+
+        let (mut q, mut bound) = (exact.q.clone(), vec![0.0; r]);
+        for (j, (qj, ej)) in q.iter_mut().zip(&mut bound).enumerate() {
+            let task = Some(bt[j]);
+            let (moved, e) = if task == best {
+                (0.5 * *qj, 0.5 * *qj)
+            } else {
+                (2.0 * *qj, *qj)
+            };
+            *qj = moved;
+            *ej = e;
+        }
+        let mut gains = block_gains(&p, &exact.c, &q).unwrap();
+        assert_ne!(
+            scores::best(&scores::task_scores(&p, &gains)),
+            best,
+            "the moved forms must mislead"
+        );
+        let (settled, recomputed) = settle(
+            &p, &post, &picks, &g, &exact.c, &mut q, &mut bound, &mut gains,
+        )
+        .unwrap();
+        assert!(recomputed > 0);
+        assert_eq!(scores::best(&settled), best);
+        assert_eq!(settled, scores::task_scores(&p, &gains));
+        for j in (0..r).filter(|&j| bound[j] == 0.0) {
+            assert!(
+                (q[j] - exact.q[j]).abs() <= 1e-12 * exact.q[j],
+                "row {j}: {} vs {}",
+                q[j],
+                exact.q[j]
+            );
+        }
+
+        let mut q = exact.q.clone();
+        let mut bound: Vec<f64> = q.iter().map(|x| 1e-14 * x).collect();
+        let mut gains = block_gains(&p, &exact.c, &q).unwrap();
+        let (_, recomputed) = settle(
+            &p, &post, &picks, &g, &exact.c, &mut q, &mut bound, &mut gains,
+        )
+        .unwrap();
+        assert_eq!(recomputed, 0);
     }
 }
