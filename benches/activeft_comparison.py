@@ -24,7 +24,10 @@ The two run in separate processes: activeft in its own virtual environment (it n
 faiss-cpu: ``benches/requirements-activeft.txt``), the selector through the real service
 (``amf-selector serve``, the Python client ``amf_selector.Client``, the request loaned in
 shared memory and written in place). activeft's time is its ``ActiveDataLoader.next`` call
-(its data already in torch tensors); the selector's is client send to ranking received.
+(its data already in torch tensors); the selector's is client send to ranking received. The
+selector's requests alternate its own choice of precision (f32 quadratic forms in the first
+step, picks settled in f64: ``docs/design.md``) with ``precision="f64"`` (every form in f64, as
+before that path existed), in the same process, so the two are measured side by side.
 
 Not part of CI (activeft takes 11-17 s and ~2.4 GiB per selection here; its environment is
 ~5.5 GB). Run::
@@ -55,6 +58,8 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import _harness as h  # noqa: E402
 
+# The selector's requests: its own choice of precision, and every product in f64.
+PRECISIONS: dict[str, str | None] = {"auto": None, "f64": "f64"}
 N_CANDIDATES = 10_000
 N_TARGETS = 1_000
 DIM = 512
@@ -170,24 +175,25 @@ def run_selector(
     noise_var : float
         activeft's noise variance.
     repeats : int
-        Number of timed requests (after one untimed warm-up).
+        Number of timed requests of each precision (after one untimed warm-up of each).
 
     Returns
     -------
     dict
-        Wall times (client send to ranking received), the selector's own timings, picks.
+        Per precision (``"auto"``: the selector's choice, ``"f64"``): wall times (client send
+        to ranking received), the selector's own timings, picks.
     """
     import amf_selector
 
     n = candidates.shape[0]
-    seconds: list[float] = []
-    timings: list[dict[str, float]] = []
-    picks: list[list[int]] = []
+    runs: dict[str, dict[str, list[Any]]] = {
+        name: {"seconds": [], "timings": [], "picks": []} for name in PRECISIONS
+    }
     with h.Selector(binary, f"bench-activeft-{os.getpid()}") as selector:
         with amf_selector.Client(
             selector.instance, timeout=600.0, max_request_bytes=64 << 20
         ) as client:
-            for i in range(repeats + 1):
+            for i, name in ((i, name) for i in range(repeats + 1) for name in PRECISIONS):
                 with client.loan(
                     n_targets=targets.shape[0],
                     n_candidates=n,
@@ -206,15 +212,19 @@ def run_selector(
                         prior_var=1.0,
                         normalize=False,
                         batch_size=BATCH,
+                        precision=PRECISIONS[name],
                     )
                     t = time.perf_counter() - started
                 if i == 0:
                     continue  # warm-up: first-touch page faults of the fresh segments
-                seconds.append(t)
-                timings.append(dict(ranking.timings))
-                picks.append([int(x) for x in ranking.picks])
-                print(f"  selector: {t * 1e3:.1f} ms (load {h.load_average()})", file=sys.stderr)
-    return {"seconds": seconds, "timings": timings, "picks": picks}
+                runs[name]["seconds"].append(t)
+                runs[name]["timings"].append(dict(ranking.timings))
+                runs[name]["picks"].append([int(x) for x in ranking.picks])
+                print(
+                    f"  selector ({name}): {t * 1e3:.1f} ms (load {h.load_average()})",
+                    file=sys.stderr,
+                )
+    return runs
 
 
 def main() -> None:
@@ -246,11 +256,15 @@ def main() -> None:
 
     aft_picks = aft["picks"][0]
     identical = all(p == aft_picks for p in aft["picks"]) and all(
-        p == aft_picks for p in ours["picks"]
+        p == aft_picks for side in ours.values() for p in side["picks"]
     )
     aft_median = statistics.median(aft["seconds"])
-    ours_median = statistics.median(ours["seconds"])
-    compute_median = statistics.median(t.get("compute", float("nan")) for t in ours["timings"])
+    medians = {name: statistics.median(side["seconds"]) for name, side in ours.items()}
+    compute = {
+        name: statistics.median(t.get("compute", float("nan")) for t in side["timings"])
+        for name, side in ours.items()
+    }
+    ours_median = medians["auto"]
     ratio = aft_median / ours_median
     doc = {
         "benchmark": "activeft",
@@ -268,14 +282,18 @@ def main() -> None:
         "load_average_start": load_start,
         "load_average_end": h.load_average(),
         "activeft": aft,
-        "selector": ours,
+        "selector": ours["auto"],
+        "selector_f64": ours["f64"],
         "activeft_median_seconds": aft_median,
         "selector_median_seconds": ours_median,
-        "selector_compute_median_seconds": compute_median,
+        "selector_compute_median_seconds": compute["auto"],
+        "selector_f64_median_seconds": medians["f64"],
+        "selector_f64_compute_median_seconds": compute["f64"],
         "ratio_activeft_over_selector": ratio,
+        "ratio_activeft_over_selector_f64": aft_median / medians["f64"],
         "identical_picks": identical,
         "picks": aft_picks,
-        "selector_picks": ours["picks"][0],
+        "selector_picks": ours["auto"]["picks"][0],
     }
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(doc, indent=2) + "\n")
@@ -288,15 +306,17 @@ def main() -> None:
         f"| {aft_median:.3f} | {', '.join(f'{s:.2f}' for s in aft['seconds'])} "
         f"| {aft['peak_rss_bytes'] / 2**30:.2f} GiB RSS |"
     )
+    for name, label in (("auto", "its choice (f32 forms)"), ("f64", '`precision="f64"`')):
+        print(
+            f"| selector `vtl`, {label}, client send to ranking received "
+            f"(engine {compute[name] * 1e3:.1f} ms) | {medians[name]:.4f} | "
+            f"{', '.join(f'{s:.4f}' for s in ours[name]['seconds'])} | |"
+        )
     print(
-        f"| selector `vtl`, service, client send to ranking received | {ours_median:.4f} | "
-        f"{', '.join(f'{s:.4f}' for s in ours['seconds'])} | |"
+        f"\nratio activeft / selector: **{ratio:.0f}x** (f64 forms: "
+        f"{aft_median / medians['f64']:.0f}x); identical picks (all 10, in order): **{identical}**"
     )
-    print(
-        f"\nratio activeft / selector: **{ratio:.0f}x**; identical picks (all 10, in order): "
-        f"**{identical}**"
-    )
-    print(f"activeft picks: {aft_picks}\nselector picks: {ours['picks'][0]}")
+    print(f"activeft picks: {aft_picks}\nselector picks: {ours['auto']['picks'][0]}")
     if not identical:
         sys.exit(1)
 

@@ -569,9 +569,10 @@ class Client:
             of several embedders): its width is checked against the rows' and it is echoed
             in the answer (``Ranking.embedding_space``).
         precision : {"f32", "f64"}, optional
-            Precision of the N*R*d cross products; ``None`` (default) lets the selector choose
-            (f32 for large requests: scores to ~1e-5 relative; f64: to rounding, about twice
-            the time of that phase).
+            Precision of the N*R*d cross products (and of the first step's quadratic forms
+            of ``vtl`` over one-row blocks, whose picks are settled in f64 either way);
+            ``None`` (default) lets the selector choose (f32 for large requests: scores to
+            ~1e-5 relative; f64: to rounding, about twice the time of that phase).
 
         Returns
         -------
@@ -1160,6 +1161,7 @@ class RequestLoan:
         seed: int = 0,
         n_tasks: int | None = None,
         embedding_space: EmbeddingSpace | None = None,
+        precision: str | None = None,
     ) -> Ranking:
         """Send the request and wait for the answer; the loan is released either way.
 
@@ -1180,6 +1182,7 @@ class RequestLoan:
             batch_size=batch_size,
             seed=seed,
             n_tasks=self._n_tasks if n_tasks is None else n_tasks,
+            precision=precision,
         )
         _check_space(embedding_space, self._dim)
         client = self._client

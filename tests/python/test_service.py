@@ -159,6 +159,39 @@ def test_loan_path_gives_the_same_answer_as_rank(client, good):
     assert_agrees(got, ref, where="loan path")
 
 
+def test_loan_send_passes_the_precision_and_refuses_an_unknown_one(client, good):
+    request, _ = good
+    n, d = request["targets"].shape
+
+    def loan():
+        req = client.loan(
+            n_targets=n,
+            n_candidates=request["candidates"].shape[0],
+            dim=d,
+            n_blocks=request["block_task"].shape[0],
+            n_tasks=request["n_tasks"],
+            n_conditioning=request["conditioning"].shape[0],
+            target_weights="target_weights" in request,
+            target_tasks="target_tasks" in request,
+            block_weight="block_weight" in request,
+            task_counts="task_counts" in request,
+        )
+        for name in amf_selector._encoding.ARRAY_NAMES:
+            if name in request:
+                np.copyto(getattr(req, name), request[name], casting="unsafe")
+        return req
+
+    scalars = {key: request[key] for key in ("objective", "batch_size", "normalize", "seed")} | {
+        key: request.get(key) for key in ("noise_var", "prior_var")
+    }
+    with loan() as req:
+        got = req.send(**scalars, precision="f64")
+    direct = client.rank(**request, precision="f64")
+    assert got.ranking == direct.ranking and got.picks.tolist() == direct.picks.tolist()
+    with loan() as req, pytest.raises(ValueError, match="f16"):
+        req.send(**scalars, precision="f16")
+
+
 def test_loan_released_without_send_and_missing_optional_arrays(client):
     with client.loan(n_targets=3, n_candidates=2, dim=4, n_blocks=1, n_tasks=1) as req:
         assert req.targets.shape == (3, 4) and req.targets.dtype == np.float32
