@@ -18,23 +18,29 @@ pub(crate) fn task_scores(p: &Problem<'_>, gains: &[f64]) -> Vec<RankedTask> {
         .iter()
         .enumerate()
         .filter(|(_, blocks)| !blocks.is_empty())
-        .map(|(task, blocks)| {
-            let w: f64 = blocks.iter().map(|&b| p.block_weights[b]).sum();
-            let score = if w > 0.0 {
-                blocks
-                    .iter()
-                    .map(|&b| p.block_weights[b] * gains[b])
-                    .sum::<f64>()
-                    / w
-            } else {
-                blocks.iter().map(|&b| gains[b]).sum::<f64>() / blocks.len() as f64
-            };
-            RankedTask {
-                task: task as u32,
-                score,
-            }
+        .map(|(task, blocks)| RankedTask {
+            task: task as u32,
+            score: weighted_mean(p, blocks, |b| gains[b]),
         })
         .collect()
+}
+
+/// The task score's weighted mean of `value` over a task's `blocks` (non-empty).
+pub(crate) fn weighted_mean(
+    p: &Problem<'_>,
+    blocks: &[usize],
+    value: impl Fn(usize) -> f64,
+) -> f64 {
+    let w: f64 = blocks.iter().map(|&b| p.block_weights[b]).sum();
+    if w > 0.0 {
+        blocks
+            .iter()
+            .map(|&b| p.block_weights[b] * value(b))
+            .sum::<f64>()
+            / w
+    } else {
+        blocks.iter().map(|&b| value(b)).sum::<f64>() / blocks.len() as f64
+    }
 }
 
 /// The same weighted means as [`task_scores`], as per-block shares of task slots (ranked tasks

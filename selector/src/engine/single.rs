@@ -197,23 +197,25 @@ fn settle(
     gains: &mut [f64],
 ) -> Result<(Vec<RankedTask>, usize), EngineError> {
     let s2 = p.scale * p.scale;
-    let gain_bounds: Vec<f64> = p
-        .blocks
-        .iter()
-        .map(|b| s2 * bound[b.start] / (c[b.start].max(0.0) + p.noise))
-        .collect();
+    let gain_bound = |b: usize| {
+        let j = p.blocks[b].start;
+        s2 * bound[j] / (c[j].max(0.0) + p.noise)
+    };
+    let task_bound =
+        |task: u32| scores::weighted_mean(p, &p.task_blocks[task as usize], gain_bound);
     let scores = scores::task_scores(p, gains);
-    let errors = scores::task_scores(p, &gain_bounds);
     let Some(best) = scores::best(&scores) else {
         return Ok((scores, 0));
     };
     let at = scores.iter().position(|t| t.task == best).unwrap_or(0);
-    let floor = scores[at].score - errors[at].score;
+    let floor = scores[at].score - task_bound(best);
+    // A task's bound is at most the largest block's: most tasks are ruled out without theirs.
+    let largest = (0..p.blocks.len()).map(gain_bound).fold(0.0, f64::max);
     let contenders: Vec<u32> = scores
         .iter()
-        .zip(&errors)
-        .filter(|(t, e)| t.task != best && t.score + e.score >= floor)
-        .map(|(t, _)| t.task)
+        .filter(|t| t.task != best && t.score + largest >= floor)
+        .filter(|t| t.score + task_bound(t.task) >= floor)
+        .map(|t| t.task)
         .collect();
     if contenders.is_empty() {
         return Ok((scores, 0));
