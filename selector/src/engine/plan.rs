@@ -44,7 +44,8 @@ impl From<amf_bridge::view::ProductPrecision> for Precision {
 pub struct Tuning {
     /// Representation of the posterior; `None` chooses the cheaper by the cost model.
     pub space: Option<Space>,
-    /// Precision of the N·R·d cross products; `None` chooses f32 from `f32_min_flops` up.
+    /// Precision of the N·R·d cross products (and of the first step's R·d² quadratic forms of
+    /// one-row `vtl`, `forms.rs`); `None` chooses f32 from `f32_min_flops` up.
     pub precision: Option<Precision>,
     /// With `precision: None`, requests whose cross products need at least this many
     /// floating-point operations use f32 (below it, f64 costs under ~20 ms).
