@@ -120,10 +120,10 @@ def test_selector_not_running_is_reported_within_connect_timeout():
     assert f"amf-selector serve --instance {instance}" in str(info.value)
 
 
-def test_loan_path_gives_the_same_answer_as_rank(client, good):
-    request, ref = good
+def filled_loan(client, request):
+    """Loan a request of ``request``'s shapes and write its arrays in."""
     n, d = request["targets"].shape
-    with client.loan(
+    req = client.loan(
         n_targets=n,
         n_candidates=request["candidates"].shape[0],
         dim=d,
@@ -134,10 +134,16 @@ def test_loan_path_gives_the_same_answer_as_rank(client, good):
         target_tasks="target_tasks" in request,
         block_weight="block_weight" in request,
         task_counts="task_counts" in request,
-    ) as req:
-        for name in amf_selector._encoding.ARRAY_NAMES:
-            if name in request:
-                np.copyto(getattr(req, name), request[name], casting="unsafe")
+    )
+    for name in amf_selector._encoding.ARRAY_NAMES:
+        if name in request:
+            np.copyto(getattr(req, name), request[name], casting="unsafe")
+    return req
+
+
+def test_loan_path_gives_the_same_answer_as_rank(client, good):
+    request, ref = good
+    with filled_loan(client, request) as req:
         kept = req.targets
         assert kept.flags.writeable and not req.released
         got = req.send(
@@ -161,34 +167,14 @@ def test_loan_path_gives_the_same_answer_as_rank(client, good):
 
 def test_loan_send_passes_the_precision_and_refuses_an_unknown_one(client, good):
     request, _ = good
-    n, d = request["targets"].shape
-
-    def loan():
-        req = client.loan(
-            n_targets=n,
-            n_candidates=request["candidates"].shape[0],
-            dim=d,
-            n_blocks=request["block_task"].shape[0],
-            n_tasks=request["n_tasks"],
-            n_conditioning=request["conditioning"].shape[0],
-            target_weights="target_weights" in request,
-            target_tasks="target_tasks" in request,
-            block_weight="block_weight" in request,
-            task_counts="task_counts" in request,
-        )
-        for name in amf_selector._encoding.ARRAY_NAMES:
-            if name in request:
-                np.copyto(getattr(req, name), request[name], casting="unsafe")
-        return req
-
     scalars = {key: request[key] for key in ("objective", "batch_size", "normalize", "seed")} | {
         key: request.get(key) for key in ("noise_var", "prior_var")
     }
-    with loan() as req:
+    with filled_loan(client, request) as req:
         got = req.send(**scalars, precision="f64")
     direct = client.rank(**request, precision="f64")
     assert got.ranking == direct.ranking and got.picks.tolist() == direct.picks.tolist()
-    with loan() as req, pytest.raises(ValueError, match="f16"):
+    with filled_loan(client, request) as req, pytest.raises(ValueError, match="f16"):
         req.send(**scalars, precision="f16")
 
 

@@ -415,6 +415,37 @@ mod tests {
 
     use crate::engine::rng::test_uniforms as random;
 
+    /// The tests' `vtl` request (4 tasks, noise 0.05) of `rows` (conditioning, targets,
+    /// candidates, each d wide), `ids` (candidate_block, block_task) and `weights` (target,
+    /// block).
+    fn vtl_view<'a>(
+        d: usize,
+        batch: u32,
+        rows: [&'a [f32]; 3],
+        ids: [&'a [u32]; 2],
+        weights: [Option<&'a [f32]>; 2],
+    ) -> RankRequestView<'a> {
+        let matrix = |x: &'a [f32]| MatrixView::new(x, x.len() / d, d).unwrap();
+        RankRequestView {
+            params: RankParams {
+                objective: Objective::Vtl,
+                n_tasks: 4,
+                batch_size: batch,
+                noise_var: 0.05,
+                ..RankParams::default()
+            },
+            conditioning: matrix(rows[0]),
+            targets: matrix(rows[1]),
+            target_weights: weights[0],
+            target_tasks: None,
+            candidates: matrix(rows[2]),
+            candidate_block: ids[0],
+            block_task: ids[1],
+            block_weight: weights[1],
+            task_counts: None,
+        }
+    }
+
     /// The incremental path and the general greedy agree on scores and picks, in both
     /// representations, with and without conditioning rows, several blocks per task and
     /// block weights (a task picked twice included).
@@ -434,24 +465,13 @@ mod tests {
             let block_weight: Vec<f32> = random(r, 5).iter().map(|x| x + 0.7).collect();
             let cb: Vec<u32> = (0..r as u32).collect();
             let bt: Vec<u32> = (0..r as u32).map(|b| b % 4).collect();
-            let req = RankRequestView {
-                params: RankParams {
-                    objective: Objective::Vtl,
-                    n_tasks: 4,
-                    batch_size: 6,
-                    noise_var: 0.05,
-                    ..RankParams::default()
-                },
-                conditioning: MatrixView::new(&cond, nd, d).unwrap(),
-                targets: MatrixView::new(&targets, n, d).unwrap(),
-                target_weights: Some(&weights),
-                target_tasks: None,
-                candidates: MatrixView::new(&cands, r, d).unwrap(),
-                candidate_block: &cb,
-                block_task: &bt,
-                block_weight: Some(&block_weight),
-                task_counts: None,
-            };
+            let req = vtl_view(
+                d,
+                6,
+                [&cond, &targets, &cands],
+                [&cb, &bt],
+                [Some(&weights), Some(&block_weight)],
+            );
             let tuning = Tuning {
                 space: Some(space),
                 transform_columns: 5,
@@ -494,24 +514,7 @@ mod tests {
         let cands = random(r * d, 12);
         let cb: Vec<u32> = (0..r as u32).collect();
         let bt: Vec<u32> = (0..r as u32).map(|b| b % 4).collect();
-        let req = RankRequestView {
-            params: RankParams {
-                objective: Objective::Vtl,
-                n_tasks: 4,
-                batch_size: 3,
-                noise_var: 0.05,
-                ..RankParams::default()
-            },
-            conditioning: MatrixView::new(&[], 0, d).unwrap(),
-            targets: MatrixView::new(&targets, n, d).unwrap(),
-            target_weights: None,
-            target_tasks: None,
-            candidates: MatrixView::new(&cands, r, d).unwrap(),
-            candidate_block: &cb,
-            block_task: &bt,
-            block_weight: None,
-            task_counts: None,
-        };
+        let req = vtl_view(d, 3, [&[], &targets, &cands], [&cb, &bt], [None, None]);
         let p = Problem::new(&req, &EngineOptions::default(), &Tuning::default()).unwrap();
         let post = Posterior::prior(p.space, d, p.noise);
         let g = Moment::new(moment::target_moment(&p));
