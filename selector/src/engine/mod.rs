@@ -41,6 +41,8 @@
 //!    - `sampling`: beyond the exact budget, a weighted task-stratified sample of the targets;
 //!    - `cross`: the streamed target × panel GEMMs and the per-block gain reductions;
 //!    - `moment`: `vtl` through the target second moment when N > d;
+//!    - `forms`: the candidates' quadratic forms with that moment, in f64 or in f32 with an
+//!      error bound per candidate (the one-row `vtl` path's first step);
 //!    - `variances`: v_a of every target, once;
 //!    - `scores`: block gains → task scores, ranking order and tie-breaks;
 //!    - `gains`: per-step gains of `amf`, `vtl`, `uncertainty`, and what a pick changes.
