@@ -42,6 +42,7 @@ Writes benches/results/activeft.json and prints a Markdown table.
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import os
 import resource
@@ -193,7 +194,7 @@ def run_selector(
         with amf_selector.Client(
             selector.instance, timeout=600.0, max_request_bytes=64 << 20
         ) as client:
-            for i, name in ((i, name) for i in range(repeats + 1) for name in PRECISIONS):
+            for i, name in itertools.product(range(repeats + 1), PRECISIONS):
                 with client.loan(
                     n_targets=targets.shape[0],
                     n_candidates=n,

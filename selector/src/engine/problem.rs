@@ -172,7 +172,7 @@ impl<'a> Problem<'a> {
         let space = tuning.space.unwrap_or_else(|| plan::choose_space(&sizes));
         // The products whose precision the plan chooses: the cross products, or on the
         // one-row `vtl` path (`single.rs`) the candidates' quadratic forms with the moment.
-        let one_row_vtl = vtl_moment && !blocks.is_empty() && blocks.iter().all(|b| b.len() == 1);
+        let one_row_vtl = vtl_moment && one_row_blocks(&blocks);
         let cross_flops = if per_target {
             steps as f64 * 2.0 * n * r * d
         } else if one_row_vtl {
@@ -401,6 +401,11 @@ fn block_ranges(
         ));
     }
     Ok(ranges)
+}
+
+/// Whether every block is one row (and there is one): the one-row `vtl` path's blocks.
+pub(crate) fn one_row_blocks(blocks: &[Range<usize>]) -> bool {
+    !blocks.is_empty() && blocks.iter().all(|b| b.len() == 1)
 }
 
 #[cfg(test)]

@@ -44,7 +44,7 @@ use super::moment;
 use super::parallel;
 use super::plan::{self, Precision};
 use super::posterior::Posterior;
-use super::problem::Problem;
+use super::problem::{one_row_blocks, Problem};
 use super::profile::{self, Profile};
 use super::scores;
 
@@ -53,10 +53,7 @@ type ScanJob<'s> = (usize, (&'s mut [f64], &'s mut [f64]));
 
 /// Whether the incremental path applies: `vtl` through the target moment, every block one row.
 pub(crate) fn applies(p: &Problem<'_>, objective: Objective) -> bool {
-    objective == Objective::Vtl
-        && p.vtl_moment
-        && !p.blocks.is_empty()
-        && p.blocks.iter().all(|b| b.len() == 1)
+    objective == Objective::Vtl && p.vtl_moment && one_row_blocks(&p.blocks)
 }
 
 /// The picks so far as rank-one corrections of the conditioned posterior's P⁻¹.
@@ -196,10 +193,9 @@ fn settle(
     bound: &mut [f64],
     gains: &mut [f64],
 ) -> Result<(Vec<RankedTask>, usize), EngineError> {
-    let s2 = p.scale * p.scale;
     let gain_bound = |b: usize| {
         let j = p.blocks[b].start;
-        s2 * bound[j] / (c[j].max(0.0) + p.noise)
+        bound[j] * gain_per_form(p, c[j])
     };
     let task_bound =
         |task: u32| scores::weighted_mean(p, &p.task_blocks[task as usize], gain_bound);
@@ -233,28 +229,38 @@ fn settle(
             picks.solve(post, &mut u);
             q[j] = g.quadratic_forms(&u, &mut work, 1)[0];
             bound[j] = 0.0;
+            gains[b] = finite_gain(b, q[j] * gain_per_form(p, c[j]))?;
             recomputed += 1;
         }
     }
-    gains.copy_from_slice(&block_gains(p, c, q)?);
     Ok((scores::task_scores(p, gains), recomputed))
 }
 
 /// Block gains s²·q_b/(c_b + ρ²) (each block is one row).
 fn block_gains(p: &Problem<'_>, c: &[f64], q: &[f64]) -> Result<Vec<f64>, EngineError> {
-    let s2 = p.scale * p.scale;
-    let gains: Vec<f64> = p
-        .blocks
+    p.blocks
         .iter()
-        .map(|b| (s2 * q[b.start] / (c[b.start].max(0.0) + p.noise)).max(0.0))
-        .collect();
-    if let Some(b) = gains.iter().position(|g| !g.is_finite()) {
-        return Err(EngineError::numerical(
+        .enumerate()
+        .map(|(b, rows)| finite_gain(b, q[rows.start] * gain_per_form(p, c[rows.start])))
+        .collect()
+}
+
+/// s²/(c_b + ρ²): a one-row block's gain per unit of its form q_b (and of its bound E_b).
+fn gain_per_form(p: &Problem<'_>, c: f64) -> f64 {
+    p.scale * p.scale / (c.max(0.0) + p.noise)
+}
+
+/// Block `b`'s gain (negative round-off clamped to 0), or an error when it is not finite.
+fn finite_gain(b: usize, gain: f64) -> Result<f64, EngineError> {
+    let gain = gain.max(0.0);
+    if gain.is_finite() {
+        Ok(gain)
+    } else {
+        Err(EngineError::numerical(
             "candidates",
             format!("the gain of block {b} is not finite; the feature scale is too extreme"),
-        ));
+        ))
     }
-    Ok(gains)
 }
 
 /// The greedy batch of `vtl` over one-row blocks (see the module documentation); `post` is
