@@ -282,6 +282,7 @@ pub(crate) fn greedy(
         selection.target_variances = Some(gains::initial_variances(p, &post, profile)?);
     }
     let started = Instant::now();
+    profile.held(moment::moment_bytes(p));
     let g = Moment::new(moment::target_moment(p));
     let g32 = (p.precision == Precision::F32).then(|| Forms32::new(&g));
     let n = p.targets.rows as f64;
