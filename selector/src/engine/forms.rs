@@ -45,9 +45,11 @@ pub(crate) enum Moment {
 }
 
 impl Moment {
-    pub(crate) fn new(mut g: ColMat) -> Self {
+    /// Factors `g` with `par` (over both cores the 512 × 512 factor of activeft's problem
+    /// takes about 1 ms less than on one).
+    pub(crate) fn new(mut g: ColMat, par: Par) -> Self {
         let full = g.clone();
-        match cholesky_lower(g.as_mut(), Par::Seq) {
+        match cholesky_lower(g.as_mut(), par) {
             Ok(()) => Moment::Factor(g),
             Err(_) => Moment::Full(full),
         }
@@ -317,7 +319,7 @@ mod tests {
                     g.col_mut(k)[i] = s;
                 }
             }
-            let moment = Moment::new(g);
+            let moment = Moment::new(g, Par::Seq);
             assert_eq!(matches!(moment, Moment::Factor(_)), n >= d, "d={d} n={n}");
             let forms = Forms32::new(&moment);
             let mut x = ColMat::zeros(d, cols);
@@ -357,7 +359,7 @@ mod tests {
         for i in 0..d {
             g.col_mut(i)[i] = 1.0;
         }
-        let forms = Forms32::new(&Moment::new(g));
+        let forms = Forms32::new(&Moment::new(g, Par::Seq));
         let mut x = ColMat::zeros(d, 1);
         x.col_mut(0).fill(1e39);
         let (mut x32, mut w32) = (ColMat::<f32>::zeros(d, 1), ColMat::<f32>::zeros(d, 1));
