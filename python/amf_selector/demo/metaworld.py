@@ -1257,7 +1257,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         plot_path,
         batch_size=config.batch_size,
         group="setting",
-        panel_title=lambda k: textwrap.fill(titles.get(k, str(k)), 70),
+        # 52 characters fit one of four panels side by side at the title's font size.
+        panel_title=lambda k: textwrap.fill(titles.get(k, str(k)), 52),
         title="Metaworld",
     )
     print()
