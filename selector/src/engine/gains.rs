@@ -95,8 +95,7 @@ impl<'p, 'a> GainEvaluator<'p, 'a> {
         let strategy = match objective {
             Objective::Vtl if p.vtl_moment => {
                 let started = Instant::now();
-                profile.held(moment::moment_bytes(p));
-                let g = moment::target_moment(p);
+                let g = moment::target_moment(p, profile);
                 let n = p.targets.rows as f64;
                 profile::add(
                     &mut profile.phases.moment,

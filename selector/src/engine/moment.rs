@@ -13,6 +13,7 @@ use super::dense::ColMat;
 use super::elem::Elem;
 use super::kernel;
 use super::problem::Problem;
+use super::profile::Profile;
 
 /// Bytes of f64 target columns staged for one triangular product of [`target_moment`].
 /// Each product call costs a fixed few milliseconds beyond its flops (activeft's problem,
@@ -31,15 +32,12 @@ fn chunk_columns(n: usize, d: usize) -> usize {
         .max(1)
 }
 
-/// Bytes [`target_moment`] holds: G and its staged columns.
-pub(crate) fn moment_bytes(p: &Problem<'_>) -> usize {
-    let (n, d) = (p.targets.rows, p.dim);
-    8 * d * (d + chunk_columns(n, d))
-}
-
-/// G = Σ_a ω_a φ_a φ_aᵀ of the raw embeddings (d × d, both triangles).
-pub(crate) fn target_moment(p: &Problem<'_>) -> ColMat {
-    moment_in_chunks(p, chunk_columns(p.targets.rows, p.dim))
+/// G = Σ_a ω_a φ_a φ_aᵀ of the raw embeddings (d × d, both triangles); the bytes it holds (G
+/// and its staged columns) go into `profile`'s working memory.
+pub(crate) fn target_moment(p: &Problem<'_>, profile: &mut Profile) -> ColMat {
+    let chunk = chunk_columns(p.targets.rows, p.dim);
+    profile.held(8 * p.dim * (p.dim + chunk));
+    moment_in_chunks(p, chunk)
 }
 
 /// [`target_moment`] with `chunk` target columns per triangular product.

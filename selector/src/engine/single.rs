@@ -282,8 +282,7 @@ pub(crate) fn greedy(
         selection.target_variances = Some(gains::initial_variances(p, &post, profile)?);
     }
     let started = Instant::now();
-    profile.held(moment::moment_bytes(p));
-    let g = Moment::new(moment::target_moment(p), p.big_par);
+    let g = Moment::new(moment::target_moment(p, profile), p.big_par);
     let g32 = (p.precision == Precision::F32).then(|| Forms32::new(&g));
     let n = p.targets.rows as f64;
     let factor = (d * d * d) as f64 / 3.0;
@@ -524,7 +523,10 @@ mod tests {
         let req = vtl_view(d, 3, [&[], &targets, &cands], [&cb, &bt], [None, None]);
         let p = Problem::new(&req, &EngineOptions::default(), &Tuning::default()).unwrap();
         let post = Posterior::prior(p.space, d, p.noise);
-        let g = Moment::new(moment::target_moment(&p), p.big_par);
+        let g = Moment::new(
+            moment::target_moment(&p, &mut Profile::default()),
+            p.big_par,
+        );
         let exact = initial_pass(&p, &post, &g, None, 1).unwrap();
         let best = scores::best(&scores::task_scores(
             &p,
