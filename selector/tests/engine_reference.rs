@@ -85,6 +85,18 @@ impl Req {
     fn n_cands(&self) -> usize {
         self.cands.len() / self.d
     }
+    /// The same request with only its first `n` target rows (their weights and tasks too).
+    fn first_targets(&self, n: usize) -> Req {
+        let mut out = self.clone();
+        out.targets.truncate(n * self.d);
+        if let Some(w) = &mut out.target_weights {
+            w.truncate(n);
+        }
+        if let Some(t) = &mut out.target_tasks {
+            t.truncate(n);
+        }
+        out
+    }
     fn view(&self) -> RankRequestView<'_> {
         RankRequestView {
             params: self.params,
@@ -1904,16 +1916,39 @@ fn gpu_paths() -> Vec<(&'static str, Path)> {
     out
 }
 
-/// Runs a GPU path and fails unless the GPU computed it.
+/// Whether the GPU backend takes `req`: everything but `vtl` on its second-moment route, which
+/// is CPU-only by design (the engine takes that route when N·R·d > R·d² + d³, where it costs
+/// less than the per-target products the GPU implements; the answer then reports
+/// `Unsupported`).
+fn gpu_takes(req: &Req) -> bool {
+    let (n, r, d) = (req.n_targets() as f64, req.n_cands() as f64, req.d as f64);
+    req.params.objective != Objective::Vtl || n * r * d <= r * d * d + d * d * d
+}
+
+/// Runs a GPU path and fails unless the GPU computed it, or, for a request the GPU does not
+/// take ([`gpu_takes`]), unless the CPU did and said why.
 fn run_gpu(req: &Req, path: &Path, label: &str) -> RankOutcome {
     let out = run_path(req, path);
-    assert_eq!(
-        out.device.device,
-        ComputeDevice::Cuda,
-        "{label}: ran on the CPU ({:?})",
-        out.device.fallback
-    );
+    assert_gpu_device(req, &out, label);
     out
+}
+
+/// The device check of [`run_gpu`].
+fn assert_gpu_device(req: &Req, out: &RankOutcome, label: &str) {
+    if gpu_takes(req) {
+        assert_eq!(
+            out.device.device,
+            ComputeDevice::Cuda,
+            "{label}: ran on the CPU ({:?})",
+            out.device.fallback
+        );
+    } else {
+        assert_eq!(
+            (out.device.device, out.device.fallback),
+            (ComputeDevice::Cpu, DeviceFallback::Unsupported),
+            "{label}: vtl's second-moment route is the CPU's"
+        );
+    }
 }
 
 fn require_gpu() {
@@ -1938,6 +1973,7 @@ fn gpu_paths_match_dense_reference() {
         reset_worst();
         let mut rng = SplitMix(20_260_301);
         let mut cases = 0;
+        let mut vtl_on_gpu = 0;
         for d in [1usize, 3, 17, 64] {
             for n_d_kind in 0..3 {
                 for objective in info_objectives() {
@@ -1957,10 +1993,15 @@ fn gpu_paths_match_dense_reference() {
                         let out = run_gpu(&req, &path, &label);
                         check_outcome(&req, &label, &path, out);
                         cases += 1;
+                        vtl_on_gpu += usize::from(objective == Objective::Vtl && gpu_takes(&req));
                     }
                 }
             }
         }
+        assert!(
+            vtl_on_gpu >= 4,
+            "{name}: only {vtl_on_gpu} per-target vtl cases on the GPU"
+        );
         report_worst(&format!("{name} random {:?}", path.tuning.gpu_cross_bytes));
         reset_worst();
         for (label, req) in adversarial_cases() {
@@ -2001,7 +2042,7 @@ fn gpu_sessions_match_dense_reference() {
                     rank_in_session_profiled(&bare.view(), &session, &path.opts, &path.tuning)
                         .unwrap();
                 let label = format!("gpu session d={d} n_D={n_d} {}", objective.name());
-                assert_eq!(out.device.device, ComputeDevice::Cuda, "{label}");
+                assert_gpu_device(&bare, &out, &label);
                 check_outcome(&req, &label, &path, out);
             }
         }
@@ -2065,6 +2106,14 @@ fn gpu_paths_agree_with_the_cpu_on_a_mid_size_request() {
     };
     for objective in info_objectives() {
         req.params.objective = objective;
+        // With all 3,000 targets vtl takes the CPU-only second-moment route; 80 of them (N < d)
+        // keep it per-target, the route the GPU implements and this test compares.
+        let req = if objective == Objective::Vtl {
+            req.first_targets(80)
+        } else {
+            req.clone()
+        };
+        assert!(gpu_takes(&req), "{}", objective.name());
         let expect = run_path(&req, &cpu);
         let top = expect.ranking[0].score;
         for (name, path) in gpu_paths() {
@@ -2208,7 +2257,7 @@ fn auto_device_without_a_gpu_is_the_cpu_path_with_identical_answers() {
         assert_eq!(cpu.device.device, ComputeDevice::Cpu);
         assert_eq!(cpu.device.fallback, DeviceFallback::None);
         if have_gpu {
-            assert_eq!(out.device.device, ComputeDevice::Cuda);
+            assert_gpu_device(&req, &out, "auto on a GPU");
             check_outcome(&req, "auto on a GPU", &Path::default_path(), out);
         } else {
             assert_eq!(
