@@ -145,6 +145,35 @@ def test_memory_outside_shared_segments_is_refused_with_the_reason(tmp_path):
     assert registrar.calls == [] and segments.mappings == []
 
 
+def test_private_memory_spanning_several_mappings_is_named_private_and_shared_gaps_are_not():
+    # On a GPU machine a plain numpy array was seen to span two adjacent anonymous mappings:
+    # the reason must still say "private", not that the mappings could not be read.
+    arr = np.zeros((1000, 64), np.float32)
+    addr, half = int(arr.ctypes.data), arr.nbytes // 2
+
+    def two_private_halves() -> list:
+        return parse_maps(
+            f"{addr:x}-{addr + half:x} rw-p 00000000 00:00 0\n"
+            f"{addr + half:x}-{addr + arr.nbytes:x} rw-p 00000000 00:00 0\n"
+        )
+
+    registrar = CountingRegistrar()
+    segments = PinnedSegments(unmap_hook=False, maps=two_private_halves)
+    with pytest.raises(NotPinnable, match="private process memory .*it spans 2 mappings"):
+        segments.pin(arr, registrar)
+
+    def two_shared_files() -> list:  # shared, but two files: no one registration can hold it
+        return parse_maps(
+            f"{addr:x}-{addr + half:x} rw-s 00000000 00:1c 11 /dev/shm/a\n"
+            f"{addr + half:x}-{addr + arr.nbytes:x} rw-s 00000000 00:1c 12 /dev/shm/b\n"
+        )
+
+    segments = PinnedSegments(unmap_hook=False, maps=two_shared_files)
+    with pytest.raises(NotPinnable, match="does not lie in one memory mapping"):
+        segments.pin(arr, registrar)
+    assert registrar.calls == []
+
+
 def test_the_pinning_budget_and_a_refusing_driver_give_reasons_and_register_nothing():
     shm = SharedFile(8 << 20)
     try:

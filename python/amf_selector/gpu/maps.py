@@ -13,7 +13,7 @@ import os
 from collections.abc import Sequence
 from dataclasses import dataclass
 
-__all__ = ["Mapping", "find_mapping", "parse_maps", "read_maps", "still_mapped"]
+__all__ = ["Mapping", "find_mapping", "overlapping", "parse_maps", "read_maps", "still_mapped"]
 
 _MAPS = "/proc/self/maps"
 _MAP_FILES = "/proc/self/map_files"
@@ -106,6 +106,18 @@ def find_mapping(addr: int, nbytes: int, mappings: Sequence[Mapping]) -> Mapping
         if mapping.contains(addr, max(nbytes, 1)):
             return mapping
     return None
+
+
+def overlapping(addr: int, nbytes: int, mappings: Sequence[Mapping]) -> list[Mapping]:
+    """Return the mappings that hold some byte of ``[addr, addr + nbytes)``, in address order.
+
+    A private buffer can span several mappings: the kernel keeps adjacent anonymous regions
+    apart when their flags differ, as in a process with CUDA's own mappings (seen on a GPU
+    machine for a plain numpy array), so the reason for refusing it must not depend on it
+    lying in one.
+    """
+    end = addr + max(nbytes, 1)
+    return sorted((m for m in mappings if m.start < end and addr < m.end), key=lambda m: m.start)
 
 
 def still_mapped(mapping: Mapping) -> bool | None:

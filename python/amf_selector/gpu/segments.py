@@ -55,7 +55,7 @@ from typing import Protocol
 import numpy as np
 
 from ..client import add_unmap_hook, remove_unmap_hook
-from .maps import Mapping, find_mapping, read_maps, still_mapped
+from .maps import Mapping, find_mapping, overlapping, read_maps, still_mapped
 
 __all__ = [
     "CELL_BYTES",
@@ -284,19 +284,24 @@ class PinnedSegments:
         for mapping in self._cells:  # checked by _drop_stale just before
             if mapping.contains(addr, nbytes):
                 return mapping
-        mapping = find_mapping(addr, nbytes, self._maps())
+        maps = self._maps()
+        mapping = find_mapping(addr, nbytes, maps)
+        # Private memory is named as such even where it spans several mappings.
+        spanned = [mapping] if mapping else overlapping(addr, nbytes, maps)
+        private = [m for m in spanned if not (m.shared and m.file_backed)]
+        if private:
+            where = private[0].path or "anonymous memory"
+            spans = "" if len(spanned) == 1 else f"; it spans {len(spanned)} mappings"
+            raise NotPinnable(
+                f"out is in private process memory ({where}, {private[0].perms}{spans}), not in "
+                "a shared-memory segment: registering memory whose lifetime the registry cannot "
+                "see is unsafe; write into a loan's view (client.loan(...)) or copy into torch "
+                "pinned memory yourself"
+            )
         if mapping is None:
             raise NotPinnable(
                 "out does not lie in one memory mapping of this process (or /proc/self/maps is "
                 "unreadable)"
-            )
-        if not (mapping.shared and mapping.file_backed):
-            where = mapping.path or "anonymous memory"
-            raise NotPinnable(
-                f"out is in private process memory ({where}, {mapping.perms}), not in a shared-"
-                "memory segment: registering memory whose lifetime the registry cannot see is "
-                "unsafe; write into a loan's view (client.loan(...)) or copy into torch pinned "
-                "memory yourself"
             )
         if not mapping.writable:
             raise NotPinnable(f"out is in a read-only mapping of {mapping.path}")
