@@ -141,7 +141,7 @@ impl<'a> Problem<'a> {
             }
             | Normalisation::Shard(ShardTotals { scale, .. }) => scale,
             Normalisation::Local { fixed_scale: None } => {
-                kernel::feature_scale(&req.params, req.targets)?
+                kernel::feature_scale(&req.params, req.targets, opts.threads)?
             }
         };
         // The plan is the whole ranking's: a shard plans with every shard's target rows.

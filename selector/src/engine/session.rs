@@ -36,7 +36,7 @@ pub struct SessionPosterior {
 
 /// κ = mean squared norm of `rows` (the `targets` given at `session_open`), accumulated in f64.
 pub fn kappa_of(rows: MatrixView<'_, f32>) -> Result<f64, EngineError> {
-    let kappa = kernel::mean_squared_norm(rows);
+    let kappa = kernel::mean_squared_norm(rows, 1);
     if kappa > 0.0 && kappa.is_finite() {
         Ok(kappa)
     } else {

@@ -63,7 +63,7 @@ impl TargetTotals {
         let rows = req.targets.rows as f64;
         Self {
             squared_norms: if req.params.normalize {
-                kernel::sum_squared_norms(req.targets)
+                kernel::sum_squared_norms(req.targets, 1)
             } else {
                 0.0
             },
