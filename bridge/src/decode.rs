@@ -1,6 +1,8 @@
 //! Validation of a request: header, section table, shapes, parameters and values, in that order,
 //! before any math. The result borrows the payload: no copy.
 
+use std::sync::atomic::{AtomicUsize, Ordering};
+
 use crate::error::{fail, WireError};
 use crate::limits::{Limits, ParamDefaults};
 use crate::sections::{Section, SectionTable};
@@ -1107,24 +1109,71 @@ pub(crate) fn matrix_named<'a>(
     })
 }
 
+/// Cores the finite check of large arrays may use (see [`set_check_threads`]).
+static CHECK_THREADS: AtomicUsize = AtomicUsize::new(1);
+
+/// Below this many entries (16 MiB of f32, a few ms on one core) the finite check stays on
+/// the calling thread: spawning costs tens of microseconds per thread.
+const PARALLEL_CHECK_MIN: usize = 1 << 22;
+
+/// Lets the finite check of arrays of at least 4 Mi entries run on up to `threads` cores (1,
+/// the default, keeps it on the calling thread). The selector sets it from `engine.threads`
+/// at start-up: on a GPU the check of W1's 110 MB request took 23 ms on one core, as long as
+/// the ranking's GPU work. The answer does not depend on it: the error names the first
+/// non-finite entry whatever the split.
+pub fn set_check_threads(threads: usize) {
+    CHECK_THREADS.store(threads.max(1), Ordering::Relaxed);
+}
+
 /// First non-finite element, found with a branch-free pass per chunk so the common (clean) case
-/// runs at memory speed.
+/// runs at memory speed, over [`set_check_threads`] cores for large arrays.
 pub(crate) fn check_finite(field: FieldId, data: &[f32]) -> Result<(), WireError> {
+    let threads = CHECK_THREADS.load(Ordering::Relaxed);
+    let first = if threads > 1 && data.len() >= PARALLEL_CHECK_MIN {
+        let part = data.len().div_ceil(threads).next_multiple_of(4096);
+        std::thread::scope(|scope| {
+            let parts: Vec<_> = data
+                .chunks(part)
+                .enumerate()
+                .map(|(k, slice)| (k, slice, scope.spawn(move || first_non_finite(slice))))
+                .collect();
+            parts
+                .into_iter()
+                .filter_map(|(k, slice, handle)| {
+                    // A scan cannot panic; were one to, this part is scanned again here, so
+                    // that no part goes unchecked.
+                    let found = handle.join().unwrap_or_else(|_| first_non_finite(slice));
+                    found.map(|i| i + k * part)
+                })
+                .min()
+        })
+    } else {
+        first_non_finite(data)
+    };
+    match first {
+        Some(i) => fail(
+            ErrorCode::NonFinite,
+            field,
+            format!("{} holds {} at flat index {i}", field.name(), data[i]),
+        ),
+        None => Ok(()),
+    }
+}
+
+/// Index of the first NaN or ±∞ in `data`.
+fn first_non_finite(data: &[f32]) -> Option<usize> {
     const EXPONENT: u32 = 0x7f80_0000;
     for (chunk_index, chunk) in data.chunks(4096).enumerate() {
         let bad = chunk
             .iter()
             .fold(false, |acc, v| acc | (v.to_bits() & EXPONENT == EXPONENT));
         if bad {
-            let i = chunk.iter().position(|v| !v.is_finite()).unwrap_or(0) + chunk_index * 4096;
-            return fail(
-                ErrorCode::NonFinite,
-                field,
-                format!("{} holds {} at flat index {i}", field.name(), data[i]),
+            return Some(
+                chunk.iter().position(|v| !v.is_finite()).unwrap_or(0) + chunk_index * 4096,
             );
         }
     }
-    Ok(())
+    None
 }
 
 fn check_non_negative(field: FieldId, data: &[f32]) -> Result<(), WireError> {

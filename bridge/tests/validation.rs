@@ -245,6 +245,58 @@ fn non_finite_values_in_every_float_array() {
     }
 }
 
+/// The finite check of a large array split over threads names the same first non-finite entry
+/// as one thread: NaN and ±∞ in different parts, at the parts' edges and in the last entry.
+#[test]
+fn a_large_array_checked_on_several_threads_names_the_first_non_finite_entry() {
+    let (rows, d) = (4096, 1100); // 4.5 Mi entries: above the threshold for a parallel check
+    let clean: Vec<f32> = (0..rows * d).map(|i| (i % 13) as f32 - 6.0).collect();
+    let cases: [&[(usize, f32)]; 4] = [
+        &[(rows * d - 1, f32::NEG_INFINITY)],
+        &[(3 * rows * d / 4, f32::NAN), (rows * d / 3, f32::INFINITY)],
+        &[
+            (1 << 20, f32::NAN),
+            ((1 << 20) + 1, f32::NAN),
+            (0, f32::INFINITY),
+        ],
+        &[(rows * d / 2, f32::NAN), (rows * d / 2 - 1, f32::NAN)],
+    ];
+    for threads in [1, 2, 3, 16] {
+        amf_bridge::decode::set_check_threads(threads);
+        for bad in cases {
+            let mut r = small_request();
+            r.targets = OwnedMatrix::new(clean.clone(), rows, d);
+            r.candidates = OwnedMatrix::new(vec![0.5; 5 * d], 5, d);
+            (r.conditioning, r.target_weights, r.target_tasks) = (None, None, None);
+            for &(i, v) in bad {
+                r.targets.data[i] = v;
+            }
+            let first = bad.iter().map(|&(i, _)| i).min().unwrap();
+            let (h, p) = r.encode(1);
+            let err = decode(&h, &p).expect_err("non-finite targets accepted");
+            assert_eq!(
+                (err.code, err.field),
+                (ErrorCode::NonFinite, FieldId::Targets)
+            );
+            assert!(
+                err.message.ends_with(&format!("at flat index {first}")),
+                "{threads} threads: {}",
+                err.message
+            );
+        }
+        let mut r = small_request();
+        r.targets = OwnedMatrix::new(clean.clone(), rows, d);
+        r.candidates = OwnedMatrix::new(vec![0.5; 5 * d], 5, d);
+        (r.conditioning, r.target_weights, r.target_tasks) = (None, None, None);
+        let (h, p) = r.encode(1);
+        assert!(
+            decode(&h, &p).is_ok(),
+            "{threads} threads: a clean request refused"
+        );
+    }
+    amf_bridge::decode::set_check_threads(1);
+}
+
 #[test]
 fn negative_weights_and_ids_out_of_range() {
     let mut r = small_request();

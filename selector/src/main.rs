@@ -110,6 +110,7 @@ fn run(cli: Cli, entered: Instant) -> Result<(), Box<dyn std::error::Error>> {
         } => {
             let config = Config::load(config.as_deref())?;
             let handler = config.handler();
+            amf_bridge::decode::set_check_threads(config.engine.threads);
             amf_selector::engine::backend::init(&handler.engine.gpu).map_err(|e| {
                 format!("engine.device = \"cuda\", but {e} (use device = \"auto\" to fall back to the CPU)")
             })?;

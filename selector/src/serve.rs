@@ -120,6 +120,8 @@ pub fn serve(config: &Config) -> Result<(), ServeError> {
     // Owner-only state: refuse a /tmp/iceoryx2 of another user before writing into it.
     log_restricted(secure_state_dirs()?);
     let handler = config.handler();
+    // Validation's finite check of large arrays may use the engine's cores.
+    amf_bridge::decode::set_check_threads(config.engine.threads);
     // Before the first request: a GPU the configuration asks for is initialised now (context,
     // libraries, kernels compiled), and its absence stops a `cuda` selector here.
     if let Some(info) =
