@@ -1,8 +1,9 @@
 """W1/W2 end to end through the service on a GPU, beside the CPU, in one run.
 
-Two selectors serve in turn on the same machine: one with ``engine.device = "cuda"`` (f32
-cross products, and TF32 with ``--tf32``), one CPU-only with ``engine.threads`` = the machine's
-cores. Each request is loaned from the Python client and written in place (zero copy); the clock
+Selectors serve in turn on the same machine: one with ``engine.device = "cuda"`` (f32 cross
+products; the default ``engine.threads`` = 2 for its host work), the same with ``engine.threads``
+= the machine's cores (validation and κ then run on every core), one with TF32 products with
+``--tf32``, and one CPU-only with ``engine.threads`` = the machine's cores. Each request is loaned from the Python client and written in place (zero copy); the clock
 starts at ``RequestLoan.send`` and stops when the ranking is decoded. The GPU selector registers
 the request's shared memory with CUDA once (the first request of each loan slot) and copies
 from it at link speed afterwards, so the first request of a fresh selector is reported apart.
@@ -147,6 +148,17 @@ def main() -> None:
     runs = [
         serve_and_time(args.binary, '[engine]\ndevice = "cuda"\n', shape, args.repeats, "gpu-f32")
     ]
+    # The same GPU selector with the machine's cores for its host work (validation, κ): the
+    # setting a GPU machine would use (engine.threads defaults to 2, the CI machine's cores).
+    runs.append(
+        serve_and_time(
+            args.binary,
+            f'[engine]\ndevice = "cuda"\nthreads = {cores}\n',
+            shape,
+            args.repeats,
+            f"gpu-f32-{cores}-threads",
+        )
+    )
     if args.tf32:
         runs.append(
             serve_and_time(
