@@ -2171,9 +2171,17 @@ fn gpu_precisions_on_ill_conditioned_requests() {
     require_gpu();
     let mut records = Vec::new();
     for (signal, n_d) in ILL_CONDITIONED {
-        let mut req = ill_conditioned_request(signal, n_d);
+        let base = ill_conditioned_request(signal, n_d);
         for objective in [Objective::Amf, Objective::Vtl] {
+            // vtl over every target takes the CPU's second-moment route; d of them keep it
+            // per-target, the route the GPU computes.
+            let mut req = if objective == Objective::Vtl {
+                base.first_targets(base.d)
+            } else {
+                base.clone()
+            };
             req.params.objective = objective;
+            assert!(gpu_takes(&req), "{}", objective.name());
             let reference = run_path(&req, &Path::forced(Space::Weight, Precision::F64, 2));
             let top = reference.ranking[0].score;
             for (name, path) in gpu_paths()

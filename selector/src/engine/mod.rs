@@ -23,8 +23,9 @@
 //! 2. Building blocks:
 //!    - `elem`: f32/f64 behind one trait;
 //!    - `lanes`: vectorised f32-row and f64 dot products (AVX2+FMA when the CPU has it);
-//!    - `kernel`: κ and the f32 → scaled f64 feature columns;
-//!    - `parallel`: chunked work over scoped threads, claimed dynamically, combined in order.
+//!    - `parallel`: chunked work over scoped threads, claimed dynamically, combined in order;
+//!    - `kernel`: κ (over the threads, in a fixed order) and the f32 → scaled f64 feature
+//!      columns.
 //! 3. The posterior and how to compute with it:
 //!    - `posterior`: P⁻¹ in weight space (d×d Cholesky, rank-m updates) or function space
 //!      (kernel-matrix Cholesky, bordering);

@@ -19,7 +19,8 @@
 //!
 //! Numerically C is bounded (0 ⪯ C ⪯ I), so forming it explicitly costs an absolute error of
 //! about ε·κ(L) on entries of size at most 1, and each downdate ε more: the reference tests
-//! (tests/rust/gpu.rs, on the device) bound the score error against an independent f64
+//! (`gpu_*` in selector/tests/engine_reference.rs, run on the device by scripts/gpu_test.sh)
+//! bound the score error against an independent f64
 //! reference on random and adversarial requests, as for the CPU.
 //!
 //! Copies: the request's rows are uploaded on a copy stream in chunks (directly from the
