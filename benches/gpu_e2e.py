@@ -3,8 +3,9 @@
 Selectors serve in turn on the same machine: one with ``engine.device = "cuda"`` (f32 cross
 products; the default ``engine.threads`` = 2 for its host work), the same with ``engine.threads``
 = the machine's cores (validation and κ then run on every core), one with TF32 products with
-``--tf32``, and one CPU-only with ``engine.threads`` = the machine's cores. Each request is loaned from the Python client and written in place (zero copy); the clock
-starts at ``RequestLoan.send`` and stops when the ranking is decoded. The GPU selector registers
+``--tf32``, and one CPU-only with ``engine.threads`` = the machine's cores. Each request is
+loaned from the Python client and written in place (zero copy); the clock starts at
+``RequestLoan.send`` and stops when the ranking is decoded. The GPU selector registers
 the request's shared memory with CUDA once (the first request of each loan slot) and copies
 from it at link speed afterwards, so the first request of a fresh selector is reported apart.
 
