@@ -22,9 +22,9 @@ use amf_bridge::view::{MatrixView, Objective, RankParams, RankRequestView};
 use nalgebra::DMatrix;
 
 use amf_selector::engine::{
-    backend, rank, rank_in_session_profiled, rank_profiled, Advance, Device, EngineErrorKind,
-    EngineOptions, GpuOptions, GpuPrecision, Precision, SessionPosterior, ShardEngine, Space,
-    TargetTotals, Tuning,
+    backend, rank, rank_in_session_profiled, rank_profiled, vtl_takes_moment_route, Advance,
+    Device, EngineErrorKind, EngineOptions, GpuOptions, GpuPrecision, Precision, SessionPosterior,
+    ShardEngine, Space, TargetTotals, Tuning,
 };
 
 // ---------------------------------------------------------------------------------------------
@@ -1917,12 +1917,10 @@ fn gpu_paths() -> Vec<(&'static str, Path)> {
 }
 
 /// Whether the GPU backend takes `req`: everything but `vtl` on its second-moment route, which
-/// is CPU-only by design (the engine takes that route when N·R·d > R·d² + d³, where it costs
-/// less than the per-target products the GPU implements; the answer then reports
-/// `Unsupported`).
+/// is CPU-only by design (the answer then reports `Unsupported`).
 fn gpu_takes(req: &Req) -> bool {
-    let (n, r, d) = (req.n_targets() as f64, req.n_cands() as f64, req.d as f64);
-    req.params.objective != Objective::Vtl || n * r * d <= r * d * d + d * d * d
+    req.params.objective != Objective::Vtl
+        || !vtl_takes_moment_route(req.n_targets(), req.n_cands(), req.d)
 }
 
 /// Runs a GPU path and fails unless the GPU computed it, or, for a request the GPU does not

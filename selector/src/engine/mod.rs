@@ -98,6 +98,7 @@ pub use error::{EngineError, EngineErrorKind};
 pub use options::{Device, EngineOptions, GpuOptions, GpuPrecision};
 pub use plan::{Precision, Tuning};
 pub use posterior::Space;
+pub use problem::vtl_takes_moment_route;
 pub use profile::{PhaseStat, Phases, Profile, SamplingReport, TaskEstimate};
 pub use session::{kappa_of, SessionPosterior};
 pub use shard::{Advance, ShardEngine, TargetTotals};

@@ -52,6 +52,15 @@ pub(crate) struct Problem<'a> {
     pub cost: (f64, f64),
 }
 
+/// Whether `vtl` with `n_targets` targets, `n_candidates` candidate rows and dimension `d`
+/// goes through the targets' second moment: that route pays R·d² + d³ per step (plus N·d²
+/// once), the per-target route N·R·d. The moment route (and the one-row path on it) runs on
+/// the CPU only; the GPU backend computes the per-target one.
+pub fn vtl_takes_moment_route(n_targets: usize, n_candidates: usize, d: usize) -> bool {
+    let (n, r, d) = (n_targets as f64, n_candidates as f64, d as f64);
+    n * r * d > r * d * d + d * d * d
+}
+
 impl<'a> Problem<'a> {
     pub(crate) fn new(
         req: &RankRequestView<'a>,
@@ -155,8 +164,8 @@ impl<'a> Problem<'a> {
         };
         let objective = req.params.objective;
         let (n, r, d) = (plan_targets as f64, req.candidates.rows as f64, dim as f64);
-        // The moment route pays R·d² + d³ per step (plus N·d² once); the per-target route N·R·d.
-        let vtl_moment = objective == Objective::Vtl && n * r * d > r * d * d + d * d * d;
+        let vtl_moment = objective == Objective::Vtl
+            && vtl_takes_moment_route(plan_targets, req.candidates.rows, dim);
         let per_target =
             matches!(objective, Objective::Amf) || (objective == Objective::Vtl && !vtl_moment);
         let steps = (req.params.batch_size as usize).max(1);
