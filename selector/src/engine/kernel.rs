@@ -71,17 +71,16 @@ const NORM_CHUNK: usize = 1 << 18;
 pub(crate) fn sum_squared_norms(rows: MatrixView<'_, f32>, threads: usize) -> f64 {
     let data = rows.data;
     let chunk_sum = |r: Range<usize>| lane_sum_of_squares(&data[r]);
-    let sequential = || {
-        (0..data.len().div_ceil(NORM_CHUNK))
-            .map(|c| chunk_sum(c * NORM_CHUNK..data.len().min((c + 1) * NORM_CHUNK)))
-            .sum()
-    };
-    if threads <= 1 || data.len() <= NORM_CHUNK {
-        return sequential();
-    }
-    // A worker cannot panic in this sum; were one to, the sequential sum gives the same bits.
-    parallel::map_chunks(data.len(), NORM_CHUNK, threads, || (), |_, r| chunk_sum(r))
-        .map_or_else(|_| sequential(), |parts| parts.iter().sum())
+    // One thread, or one chunk, runs inline. A worker cannot panic in this sum; were one to,
+    // the same partial sums on this thread give the same bits.
+    parallel::map_chunks(data.len(), NORM_CHUNK, threads, || (), |_, r| chunk_sum(r)).map_or_else(
+        |_| {
+            (0..data.len().div_ceil(NORM_CHUNK))
+                .map(|c| chunk_sum(c * NORM_CHUNK..data.len().min((c + 1) * NORM_CHUNK)))
+                .sum()
+        },
+        |parts| parts.iter().sum(),
+    )
 }
 
 /// Σ x² in f64 over eight lanes.
