@@ -3,10 +3,11 @@
 # from a bundle made by scripts/gpu_bundle.sh (no Rust toolchain needed) or from a built
 # checkout (bin/ absent: uses target/release and cargo's test executables).
 #
-#   bash scripts/gpu_test.sh [smoke|short|quick|w2|full]   # results in $AMF_GPU_RESULTS (default benches/results)
+#   bash scripts/gpu_test.sh [smoke|short|tests|quick|w2|full]   # results in $AMF_GPU_RESULTS (default benches/results)
 #
 # smoke (~2 min): the engine's GPU paths against the f64 reference, W1 on the GPU and 16 threads;
 # short (~4 min): all the engine's GPU tests, W1 engine and end to end beside the CPU, 3 repeats;
+# tests (~2 min): every GPU test (the engine's and the service's), no figures;
 # quick (~5 min): every GPU test (the engine's, then, after W1 on the GPU (f32 and TF32) beside
 #   the machine's CPU cores, engine and end to end, the service's);
 # w2 (~5 min): W2 the same way; full (default): quick, then w2 (the README's GPU table).
@@ -81,10 +82,11 @@ case "$mode" in
     step "engine vs f64 reference on the GPU" 90 "$t_ref" --ignored gpu_ --test-threads 1 --nocapture
     step "W1 engine (GPU f32/TF32, CPU 16 and 2 threads)" 80 "$bench" --workloads w1 --repeats 3 --cpu-threads 16,2 --cpu-repeats 1 --out "$results/gpu_engine_w1.json"
     step "W1 end to end through the service" 60 "$py" benches/gpu_e2e.py --workload w1 --repeats 3 --cpu-repeats 1 --binary "$sel" --out "$results/gpu_e2e_w1.json" ;;
+  tests) engine_tests; service_tests ;;  # every GPU test, no figures
   quick) engine_tests; w1; service_tests ;;
   w2) w2 ;;
   full) engine_tests; w1; service_tests; w2 ;;
-  *) echo "usage: gpu_test.sh [smoke|short|quick|w2|full]"; exit 2 ;;
+  *) echo "usage: gpu_test.sh [smoke|short|tests|quick|w2|full]"; exit 2 ;;
 esac
 echo "gpu_test.sh: $failures step(s) failed"
 exit "$failures"
