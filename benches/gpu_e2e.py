@@ -1,9 +1,10 @@
 """W1/W2 end to end through the service on a GPU, beside the CPU, in one run.
 
 Selectors serve in turn on the same machine: one with ``engine.device = "cuda"`` (f32 cross
-products; the default ``engine.threads`` = 2 for its host work), the same with ``engine.threads``
-= the machine's cores (validation and κ then run on every core), one with TF32 products with
-``--tf32``, and one CPU-only with ``engine.threads`` = the machine's cores. Each request is
+products) and the default ``engine.threads`` (the machine's cores, at most 16: validation and κ
+run on them), the same with two threads for its host work (what a host that spares the
+fine-tuning job its cores would set), one with TF32 products with ``--tf32``, and one CPU-only
+with ``engine.threads`` = the machine's cores. Each request is
 loaned from the Python client and written in place (zero copy); the clock starts at
 ``RequestLoan.send`` and stops when the ranking is decoded. The GPU selector registers
 the request's shared memory with CUDA once (the first request of each loan slot) and copies
@@ -149,15 +150,15 @@ def main() -> None:
     runs = [
         serve_and_time(args.binary, '[engine]\ndevice = "cuda"\n', shape, args.repeats, "gpu-f32")
     ]
-    # The same GPU selector with the machine's cores for its host work (validation, κ): the
-    # setting a GPU machine would use (engine.threads defaults to 2, the CI machine's cores).
+    # The same GPU selector with two cores for its host work (validation, κ): how much of the
+    # end-to-end time the host's share is.
     runs.append(
         serve_and_time(
             args.binary,
-            f'[engine]\ndevice = "cuda"\nthreads = {cores}\n',
+            '[engine]\ndevice = "cuda"\nthreads = 2\n',
             shape,
             args.repeats,
-            f"gpu-f32-{cores}-threads",
+            "gpu-f32-2-threads",
         )
     )
     if args.tf32:

@@ -9,7 +9,7 @@ use amf_bridge::limits::{Limits, ParamDefaults, SessionLimits, ShardLimits};
 use amf_bridge::transport::Qos;
 use serde::{Deserialize, Serialize};
 
-use crate::engine::{Device, EngineOptions, GpuOptions, GpuPrecision};
+use crate::engine::{default_threads, Device, EngineOptions, GpuOptions, GpuPrecision};
 use crate::handler::HandlerConfig;
 
 /// The whole configuration file.
@@ -65,7 +65,9 @@ impl Default for ServiceConfig {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct EngineConfig {
-    /// Worker threads for the dense linear algebra.
+    /// Worker threads for the dense linear algebra and, on a GPU, the host's share (the
+    /// request's finite check and κ). Default: the cores this process may run on, at most 16
+    /// (on a GPU host the host share is what separates a ranking from the GPU's FLOP bound).
     pub threads: usize,
     /// Work budget of one ranking in GFLOP (10⁹ floating-point operations; 2 cores do roughly
     /// 100–250 per second). A per-target objective (`amf`, `vtl` per target) whose exact cost
@@ -97,7 +99,7 @@ impl Default for EngineConfig {
     fn default() -> Self {
         let gpu = GpuOptions::default();
         Self {
-            threads: 2,
+            threads: default_threads(),
             exact_budget_gflop: None,
             device: gpu.device,
             cuda_device: gpu.ordinal,
@@ -387,6 +389,18 @@ mod tests {
             assert!(err.contains(needle), "{text}: {err}");
         }
         assert!(Config::default().check().is_ok());
+    }
+
+    #[test]
+    fn threads_default_to_the_cores_at_most_sixteen_and_an_explicit_count_is_kept() {
+        let cores = std::thread::available_parallelism().unwrap().get();
+        let default = Config::default().engine.threads;
+        assert_eq!(default, cores.min(crate::engine::MAX_DEFAULT_THREADS));
+        assert!((1..=16).contains(&default));
+        assert_eq!(EngineOptions::default().threads, default);
+        let config: Config = toml::from_str("[engine]\nthreads = 40\n").unwrap();
+        assert!(config.check().is_ok());
+        assert_eq!(config.handler().engine.threads, 40);
     }
 
     #[test]

@@ -95,7 +95,9 @@ use amf_bridge::outcome::{ComputeMode, RankOutcome, RankedTask, SamplingSummary,
 use amf_bridge::view::{MatrixView, Objective, RankRequestView};
 
 pub use error::{EngineError, EngineErrorKind};
-pub use options::{Device, EngineOptions, GpuOptions, GpuPrecision};
+pub use options::{
+    default_threads, Device, EngineOptions, GpuOptions, GpuPrecision, MAX_DEFAULT_THREADS,
+};
 pub use plan::{Precision, Tuning};
 pub use posterior::Space;
 pub use problem::vtl_takes_moment_route;

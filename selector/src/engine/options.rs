@@ -62,6 +62,21 @@ impl Default for GpuOptions {
     }
 }
 
+/// Most worker threads the engine takes by default.
+///
+/// Measured on a 16-core GPU host (README, "The GPU backend"): W1's host work (validation and
+/// κ) and the CPU fallback still speed up to 16 threads; beyond them the sidecar would mostly
+/// take cores from the fine-tuning job it serves. Set `threads` explicitly for more.
+pub const MAX_DEFAULT_THREADS: usize = 16;
+
+/// The default thread count: the cores this process may run on, at most
+/// [`MAX_DEFAULT_THREADS`] (2 on the 2-core machines of the CPU figures).
+pub fn default_threads() -> usize {
+    std::thread::available_parallelism()
+        .map_or(1, |n| n.get())
+        .min(MAX_DEFAULT_THREADS)
+}
+
 /// How the engine may use the machine.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct EngineOptions {
@@ -88,7 +103,7 @@ impl EngineOptions {
 impl Default for EngineOptions {
     fn default() -> Self {
         Self {
-            threads: 2,
+            threads: default_threads(),
             exact_budget_flops: None,
             gpu: GpuOptions::default(),
         }
