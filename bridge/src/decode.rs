@@ -1,9 +1,10 @@
 //! Validation of a request: header, section table, shapes, parameters and values, in that order,
 //! before any math. The result borrows the payload: no copy.
 
-use std::sync::atomic::{AtomicUsize, Ordering};
-
 use crate::error::{fail, WireError};
+pub(crate) use crate::finite::check_finite;
+use crate::finite::check_finite_summing_squares;
+pub use crate::finite::set_check_threads;
 use crate::limits::{Limits, ParamDefaults};
 use crate::sections::{Section, SectionTable};
 use crate::view::{
@@ -382,13 +383,9 @@ pub(crate) fn rank_body<'a>(
         .map(|s| vector_u32(s, n_tasks, "one per task (n_tasks)"))
         .transpose()?;
 
-    for (field, data) in [
-        (FieldId::Targets, targets.data),
-        (FieldId::Conditioning, conditioning.data),
-        (FieldId::Candidates, candidates.data),
-    ] {
-        check_finite(field, data)?;
-    }
+    let targets_sum_squares = check_finite_summing_squares(FieldId::Targets, targets.data)?;
+    check_finite(FieldId::Conditioning, conditioning.data)?;
+    check_finite(FieldId::Candidates, candidates.data)?;
     for (field, data) in [
         (FieldId::TargetWeights, target_weights),
         (FieldId::BlockWeight, block_weight),
@@ -408,6 +405,7 @@ pub(crate) fn rank_body<'a>(
         params,
         conditioning,
         targets,
+        targets_sum_squares: Some(targets_sum_squares),
         target_weights,
         target_tasks,
         candidates,
@@ -1107,73 +1105,6 @@ pub(crate) fn matrix_named<'a>(
             format!("{name}'s shape disagrees with its length"),
         )
     })
-}
-
-/// Cores the finite check of large arrays may use (see [`set_check_threads`]).
-static CHECK_THREADS: AtomicUsize = AtomicUsize::new(1);
-
-/// Below this many entries (16 MiB of f32, a few ms on one core) the finite check stays on
-/// the calling thread: spawning costs tens of microseconds per thread.
-const PARALLEL_CHECK_MIN: usize = 1 << 22;
-
-/// Lets the finite check of arrays of at least 4 Mi entries run on up to `threads` cores (1,
-/// the default, keeps it on the calling thread). The selector sets it from `engine.threads`
-/// at start-up: on a GPU the check of W1's 110 MB request took 23 ms on one core, as long as
-/// the ranking's GPU work. The answer does not depend on it: the error names the first
-/// non-finite entry whatever the split.
-pub fn set_check_threads(threads: usize) {
-    CHECK_THREADS.store(threads.max(1), Ordering::Relaxed);
-}
-
-/// First non-finite element, found with a branch-free pass per chunk so the common (clean) case
-/// runs at memory speed, over [`set_check_threads`] cores for large arrays.
-pub(crate) fn check_finite(field: FieldId, data: &[f32]) -> Result<(), WireError> {
-    let threads = CHECK_THREADS.load(Ordering::Relaxed);
-    let first = if threads > 1 && data.len() >= PARALLEL_CHECK_MIN {
-        let part = data.len().div_ceil(threads).next_multiple_of(4096);
-        std::thread::scope(|scope| {
-            let parts: Vec<_> = data
-                .chunks(part)
-                .enumerate()
-                .map(|(k, slice)| (k, slice, scope.spawn(move || first_non_finite(slice))))
-                .collect();
-            parts
-                .into_iter()
-                .filter_map(|(k, slice, handle)| {
-                    // A scan cannot panic; were one to, this part is scanned again here, so
-                    // that no part goes unchecked.
-                    let found = handle.join().unwrap_or_else(|_| first_non_finite(slice));
-                    found.map(|i| i + k * part)
-                })
-                .min()
-        })
-    } else {
-        first_non_finite(data)
-    };
-    match first {
-        Some(i) => fail(
-            ErrorCode::NonFinite,
-            field,
-            format!("{} holds {} at flat index {i}", field.name(), data[i]),
-        ),
-        None => Ok(()),
-    }
-}
-
-/// Index of the first NaN or ±∞ in `data`.
-fn first_non_finite(data: &[f32]) -> Option<usize> {
-    const EXPONENT: u32 = 0x7f80_0000;
-    for (chunk_index, chunk) in data.chunks(4096).enumerate() {
-        let bad = chunk
-            .iter()
-            .fold(false, |acc, v| acc | (v.to_bits() & EXPONENT == EXPONENT));
-        if bad {
-            return Some(
-                chunk.iter().position(|v| !v.is_finite()).unwrap_or(0) + chunk_index * 4096,
-            );
-        }
-    }
-    None
 }
 
 fn check_non_negative(field: FieldId, data: &[f32]) -> Result<(), WireError> {

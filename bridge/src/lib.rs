@@ -16,6 +16,7 @@
 pub mod client;
 pub mod decode;
 pub mod error;
+pub mod finite;
 pub mod layout;
 pub mod limits;
 pub mod outcome;

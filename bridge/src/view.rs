@@ -188,6 +188,10 @@ pub struct RankRequestView<'a> {
     pub conditioning: MatrixView<'a, f32>,
     /// `f32[N, d]`, at least one row.
     pub targets: MatrixView<'a, f32>,
+    /// Σ of the squares of every entry of `targets`, as [`crate::finite::sum_of_squares`]
+    /// computes it, when validation has made it (it checks the targets that way); `None`
+    /// otherwise, and the engine computes it. Never set it to anything else.
+    pub targets_sum_squares: Option<f64>,
     /// `f32[N]`; `None` means uniform.
     pub target_weights: Option<&'a [f32]>,
     /// `u32[N]`; `None` means no per-task diagnostics of the targets.

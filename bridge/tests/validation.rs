@@ -67,6 +67,19 @@ fn well_formed_request_decodes_to_identical_views() {
     )
     .unwrap();
     assert_eq!(view.targets.data, &request.targets.data[..]);
+    let squares: f64 = request
+        .targets
+        .data
+        .iter()
+        .map(|&x| f64::from(x).powi(2))
+        .sum();
+    let carried = view
+        .targets_sum_squares
+        .expect("validation sums the targets' squares");
+    assert!(
+        (carried - squares).abs() <= 1e-12 * squares,
+        "{carried} vs {squares}"
+    );
     assert_eq!(view.candidates.rows, 5);
     assert_eq!(view.conditioning.rows, 2);
     assert_eq!(view.candidate_block, &request.candidate_block[..]);
@@ -289,9 +302,18 @@ fn a_large_array_checked_on_several_threads_names_the_first_non_finite_entry() {
         r.candidates = OwnedMatrix::new(vec![0.5; 5 * d], 5, d);
         (r.conditioning, r.target_weights, r.target_tasks) = (None, None, None);
         let (h, p) = r.encode(1);
-        assert!(
-            decode(&h, &p).is_ok(),
-            "{threads} threads: a clean request refused"
+        let view = decode_request(
+            &h,
+            bytemuck::cast_slice(&p),
+            &Limits::default(),
+            &ParamDefaults::default(),
+        )
+        .unwrap_or_else(|e| panic!("{threads} threads: a clean request refused: {e}"));
+        // The check is the targets' sum of squares, which the engine then uses for κ.
+        assert_eq!(
+            view.targets_sum_squares.map(f64::to_bits),
+            Some(amf_bridge::finite::sum_of_squares(&clean, 1).to_bits()),
+            "{threads} threads"
         );
     }
     amf_bridge::decode::set_check_threads(1);

@@ -316,6 +316,7 @@ impl<'a> ReducedRequest<'a> {
                 cols: d,
             },
             targets: self.targets,
+            targets_sum_squares: None,
             target_weights: Some(&self.target_weights),
             target_tasks: Some(&self.target_tasks),
             candidates: MatrixView {

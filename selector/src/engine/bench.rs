@@ -165,6 +165,7 @@ impl Data {
             conditioning: MatrixView::new(&self.conditioning, rows(&self.conditioning), d)
                 .expect("shape"),
             targets: MatrixView::new(&self.targets, rows(&self.targets), d).expect("shape"),
+            targets_sum_squares: None,
             target_weights: None,
             target_tasks: None,
             candidates: MatrixView::new(&self.candidates, rows(&self.candidates), d)

@@ -346,6 +346,7 @@ mod tests {
             },
             conditioning: MatrixView::new(&cond, nd, d).unwrap(),
             targets: MatrixView::new(&targets, n, d).unwrap(),
+            targets_sum_squares: None,
             target_weights: Some(&weights),
             target_tasks: None,
             candidates: MatrixView::new(&cands, r, d).unwrap(),

@@ -149,9 +149,12 @@ impl<'a> Problem<'a> {
                 fixed_scale: Some(scale),
             }
             | Normalisation::Shard(ShardTotals { scale, .. }) => scale,
-            Normalisation::Local { fixed_scale: None } => {
-                kernel::feature_scale(&req.params, req.targets, opts.threads)?
-            }
+            Normalisation::Local { fixed_scale: None } => kernel::feature_scale(
+                &req.params,
+                req.targets,
+                req.targets_sum_squares,
+                opts.threads,
+            )?,
         };
         // The plan is the whole ranking's: a shard plans with every shard's target rows.
         let plan_targets = shard.map_or(n_targets, |t| t.n_targets);

@@ -63,7 +63,8 @@ impl TargetTotals {
         let rows = req.targets.rows as f64;
         Self {
             squared_norms: if req.params.normalize {
-                kernel::sum_squared_norms(req.targets, 1)
+                req.targets_sum_squares
+                    .unwrap_or_else(|| kernel::sum_squared_norms(req.targets, 1))
             } else {
                 0.0
             },

@@ -442,6 +442,7 @@ mod tests {
             },
             conditioning: matrix(rows[0]),
             targets: matrix(rows[1]),
+            targets_sum_squares: None,
             target_weights: weights[0],
             target_tasks: None,
             candidates: matrix(rows[2]),

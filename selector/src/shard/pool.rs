@@ -127,6 +127,7 @@ impl PoolShard {
             params: req.params,
             conditioning: MatrixView::empty(req.dim()),
             targets: pairs,
+            targets_sum_squares: None,
             target_weights: None,
             target_tasks: None,
             candidates: MatrixView::empty(req.dim()),
@@ -573,6 +574,7 @@ impl PoolShard {
             params: req.params,
             conditioning,
             targets: req.pool_embeddings,
+            targets_sum_squares: None,
             target_weights: Some(&self.target_weights),
             target_tasks: Some(&self.target_tasks),
             candidates: MatrixView {
