@@ -152,7 +152,13 @@ pub enum KappaSource<'a> {
     /// The header's `kappa` (finite, > 0).
     Explicit(f64),
     /// The mean squared norm of these rows (the `targets` given at open; finite, d columns).
-    Targets(MatrixView<'a, f32>),
+    Targets {
+        /// The rows.
+        rows: MatrixView<'a, f32>,
+        /// Σ of the squares of their entries, made by validation as
+        /// [`crate::finite::sum_of_squares`] computes it.
+        sum_squares: f64,
+    },
 }
 
 /// A validated `session_open` request, borrowed from its payload.
@@ -238,8 +244,11 @@ pub fn decode_session_open<'a>(
                     "targets at session_open must have at least one row (κ is their mean squared norm)",
                 );
             }
-            check_finite(FieldId::Targets, t.data)?;
-            KappaSource::Targets(t)
+            let sum_squares = check_finite_summing_squares(FieldId::Targets, t.data)?;
+            KappaSource::Targets {
+                rows: t,
+                sum_squares,
+            }
         }
         (_, None) if !normalize => KappaSource::One,
         (_, None) => {

@@ -52,7 +52,7 @@ fn check_threads(len: usize) -> usize {
 /// large arrays.
 pub(crate) fn check_finite(field: FieldId, data: &[f32]) -> Result<(), WireError> {
     let threads = check_threads(data.len());
-    let part = data.len().div_ceil(threads).next_multiple_of(4096).max(1);
+    let part = data.len().div_ceil(threads).next_multiple_of(4096);
     let first = in_parts(data.len(), part, threads, |r| {
         first_non_finite(&data[r.clone()]).map(|i| i + r.start)
     })

@@ -148,9 +148,13 @@ fuzz_target!(|data: &[u8]| {
             match v.kappa {
                 KappaSource::One => {}
                 KappaSource::Explicit(k) => assert!(k.is_finite() && k > 0.0),
-                KappaSource::Targets(t) => {
+                KappaSource::Targets {
+                    rows: t,
+                    sum_squares,
+                } => {
                     check_matrix(&t, payload);
                     assert_eq!(t.cols, v.conditioning.cols);
+                    assert!(sum_squares.is_finite() && sum_squares >= 0.0);
                 }
             }
         }

@@ -140,7 +140,9 @@ impl SessionStore {
         let kappa = match view.kappa {
             KappaSource::One => 1.0,
             KappaSource::Explicit(k) => k,
-            KappaSource::Targets(t) => engine::kappa_of(t).map_err(engine_error)?,
+            KappaSource::Targets { rows, sum_squares } => {
+                engine::kappa_of(rows, Some(sum_squares)).map_err(engine_error)?
+            }
         };
         let mut posterior = SessionPosterior::new(rows.cols, view.noise_var, view.prior_var, kappa)
             .map_err(engine_error)?;

@@ -577,7 +577,7 @@ fn run_session(req: &Req, first: usize, step: usize) -> (RankOutcome, Space) {
     let p = req.params;
     let view = req.view();
     let kappa = if p.normalize {
-        amf_selector::engine::kappa_of(view.targets).unwrap()
+        amf_selector::engine::kappa_of(view.targets, None).unwrap()
     } else {
         1.0
     };
@@ -2030,7 +2030,7 @@ fn gpu_sessions_match_dense_reference() {
                 let req = random_request(&mut rng, d, n_d, objective, true, 3);
                 let p = req.params;
                 let view = req.view();
-                let kappa = amf_selector::engine::kappa_of(view.targets).unwrap();
+                let kappa = amf_selector::engine::kappa_of(view.targets, None).unwrap();
                 let mut session =
                     SessionPosterior::new(d, p.noise_var, p.prior_var, kappa).unwrap();
                 let rows = MatrixView::new(&req.cond, req.n_cond(), d).unwrap();

@@ -23,13 +23,7 @@ pub(crate) fn feature_scale(
     threads: usize,
 ) -> Result<f64, EngineError> {
     let kappa = if params.normalize {
-        match sum_squares {
-            Some(sum) if targets.rows > 0 => {
-                debug_assert_eq!(sum.to_bits(), sum_squared_norms(targets, 1).to_bits());
-                sum / targets.rows as f64
-            }
-            _ => mean_squared_norm(targets, threads),
-        }
+        mean_squared_norm(targets, sum_squares, threads)
     } else {
         1.0
     };
@@ -57,13 +51,20 @@ pub(crate) fn scale_of_kappa(prior_var: f64, kappa: f64) -> Result<f64, EngineEr
     Ok(scale)
 }
 
-/// κ = mean over rows of ‖φ‖², accumulated in f64 (f32 squares of large values overflow),
-/// over `threads` cores.
-pub(crate) fn mean_squared_norm(rows: MatrixView<'_, f32>, threads: usize) -> f64 {
+/// κ = mean over rows of ‖φ‖², accumulated in f64 (f32 squares of large values overflow):
+/// from `sum_squares` where validation made Σ‖φ‖² (it checks target rows that way), else
+/// summed here over `threads` cores.
+pub(crate) fn mean_squared_norm(
+    rows: MatrixView<'_, f32>,
+    sum_squares: Option<f64>,
+    threads: usize,
+) -> f64 {
     if rows.rows == 0 {
         return 0.0;
     }
-    sum_squared_norms(rows, threads) / rows.rows as f64
+    let sum = sum_squares.unwrap_or_else(|| sum_squared_norms(rows, threads));
+    debug_assert_eq!(sum.to_bits(), sum_squared_norms(rows, 1).to_bits());
+    sum / rows.rows as f64
 }
 
 /// Σ over rows of ‖φ‖² (see [`mean_squared_norm`]); 0 for no rows. The bridge's sum, in fixed

@@ -34,9 +34,10 @@ pub struct SessionPosterior {
     scale: f64,
 }
 
-/// κ = mean squared norm of `rows` (the `targets` given at `session_open`), accumulated in f64.
-pub fn kappa_of(rows: MatrixView<'_, f32>) -> Result<f64, EngineError> {
-    let kappa = kernel::mean_squared_norm(rows, 1);
+/// κ = mean squared norm of `rows` (the `targets` given at `session_open`), accumulated in f64;
+/// `sum_squares` is their Σ‖φ‖² where validation made it.
+pub fn kappa_of(rows: MatrixView<'_, f32>, sum_squares: Option<f64>) -> Result<f64, EngineError> {
+    let kappa = kernel::mean_squared_norm(rows, sum_squares, 1);
     if kappa > 0.0 && kappa.is_finite() {
         Ok(kappa)
     } else {
